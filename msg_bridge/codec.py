@@ -1,0 +1,320 @@
+"""The one codec between numpy arrays and the ros2_rl messages.
+
+Both messages are ``std_msgs/msg/Float64MultiArray`` (standard types only, so
+``ros2 topic echo``, rosbag2 and Foxglove show them) holding a row per env and a
+self-describing layout: ``dim[0]`` is labelled ``env`` and counts the rows,
+``dim[1]`` names the columns, e.g.
+``env_index,episode,step,reward,terminated,truncated,action[1],obs[4]``.
+Float64 holds every id exactly (below 2**53), so decode(encode(x)) == x.
+
+This module is the only place that knows those layouts: nodes, the recorder,
+the player and the offline trainer all go through it.
+"""
+
+from __future__ import annotations
+
+import array
+import json
+import re
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+
+from msg_bridge.errors import InvalidMessage
+
+__all__ = [
+    'STEP_COLUMNS',
+    'ACTION_COLUMNS',
+    'StepBatch',
+    'ActionBatch',
+    'step_columns_label',
+    'action_columns_label',
+    'encode_step',
+    'decode_step',
+    'step_array',
+    'step_from_array',
+    'encode_action',
+    'decode_action',
+    'EnvInfo',
+    'encode_env_info',
+    'decode_env_info',
+]
+
+STEP_COLUMNS = ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated')
+"""Scalar columns of a step row, before ``action[K]`` and ``obs[D]``."""
+ACTION_COLUMNS = ('env_index', 'episode', 'step')
+"""Scalar columns of an action row, before ``action[K]``."""
+ROW_LABEL = 'env'
+MAX_EXACT_ID = 2**53
+_VECTOR = re.compile(r'^(\w+)\[(\d+)\]$')
+
+
+@dataclass(frozen=True)
+class StepBatch:
+    """One step of N envs, as the env publishes it (DESIGN rule 3).
+
+    Row i is env ``env_index[i]`` at ``step[i]`` of ``episode[i]``: the
+    observation it reached, the reward and flags of the transition into it, and
+    the action that produced it (NaN on step 0, where no action led there).
+    """
+
+    env_index: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    action: np.ndarray
+    observation: np.ndarray
+    rows: np.ndarray | None = field(default=None, compare=False, repr=False)
+    """The (N, 6 + K + D) rows these columns are views of, when decoded."""
+
+    def __len__(self) -> int:
+        return len(self.env_index)
+
+    @property
+    def done(self) -> np.ndarray:
+        """Rows whose episode ended here, by either flag."""
+        return self.terminated | self.truncated
+
+
+@dataclass(frozen=True)
+class ActionBatch:
+    """Actions for N envs, each naming the (episode, step) it answers."""
+
+    env_index: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    action: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.env_index)
+
+
+def step_columns_label(action_size: int, observation_size: int) -> str:
+    return ','.join(STEP_COLUMNS + (f'action[{action_size}]', f'obs[{observation_size}]'))
+
+
+def action_columns_label(action_size: int) -> str:
+    return ','.join(ACTION_COLUMNS + (f'action[{action_size}]',))
+
+
+def _message(rows: np.ndarray, columns_label: str) -> Float64MultiArray:
+    count, width = rows.shape
+    msg = Float64MultiArray()
+    msg.layout.dim = [
+        MultiArrayDimension(label=ROW_LABEL, size=count, stride=count * width),
+        MultiArrayDimension(label=columns_label, size=width, stride=width),
+    ]
+    msg.layout.data_offset = 0
+    # array.array from bytes skips the per-element checks of the generated setter.
+    msg.data = array.array('d', np.ascontiguousarray(rows, dtype=np.float64).tobytes())
+    return msg
+
+
+def _parse_columns(label: str, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str) -> list[int]:
+    """Check a column label and return the sizes of its vector columns."""
+    parts = label.split(',')
+    expected = len(scalars) + len(vectors)
+    if len(parts) != expected or tuple(parts[: len(scalars)]) != scalars:
+        raise InvalidMessage(
+            f'{what}: layout.dim[1].label is {label!r}, expected '
+            f'{",".join(scalars + tuple(v + "[n]" for v in vectors))!r}'
+        )
+    sizes = []
+    for part, name in zip(parts[len(scalars):], vectors):
+        match = _VECTOR.match(part)
+        if match is None or match.group(1) != name:
+            raise InvalidMessage(f'{what}: layout.dim[1].label column {part!r}, expected {name}[n]')
+        sizes.append(int(match.group(2)))
+    return sizes
+
+
+def _rows(msg: Float64MultiArray, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str):
+    dims = msg.layout.dim
+    if len(dims) != 2:
+        raise InvalidMessage(f'{what}: layout.dim has {len(dims)} dimensions, expected 2 (env, columns)')
+    if dims[0].label != ROW_LABEL:
+        raise InvalidMessage(f'{what}: layout.dim[0].label is {dims[0].label!r}, expected {ROW_LABEL!r}')
+    sizes = _parse_columns(dims[1].label, scalars, vectors, what)
+    count, width = dims[0].size, dims[1].size
+    if width != len(scalars) + sum(sizes):
+        raise InvalidMessage(
+            f'{what}: layout.dim[1].size is {width}, but the columns {dims[1].label!r} need '
+            f'{len(scalars) + sum(sizes)}'
+        )
+    if msg.layout.data_offset != 0:
+        raise InvalidMessage(f'{what}: layout.data_offset is {msg.layout.data_offset}, expected 0')
+    if dims[0].stride != count * width or dims[1].stride != width:
+        raise InvalidMessage(
+            f'{what}: layout strides are ({dims[0].stride}, {dims[1].stride}), '
+            f'expected ({count * width}, {width})'
+        )
+    data = np.frombuffer(msg.data, dtype=np.float64) if len(msg.data) else np.empty(0)
+    if data.size != count * width:
+        raise InvalidMessage(f'{what}: data has {data.size} values, layout says {count} x {width}')
+    return data.reshape(count, width), sizes
+
+
+def _ids(rows: np.ndarray, column: int, name: str, what: str, upper: int | None = None) -> np.ndarray:
+    values = rows[:, column]
+    bad = ~np.isfinite(values) | (values < 0) | (values >= MAX_EXACT_ID) | (values != np.floor(values))
+    if upper is not None:
+        bad |= values >= upper
+    if bad.any():
+        row = int(np.argmax(bad))
+        allowed = f'an integer in [0, {upper})' if upper is not None else 'a non-negative integer'
+        raise InvalidMessage(f'{what}: {name} is {values[row]!r} in row {row}, expected {allowed}')
+    return values.astype(np.int64)
+
+
+def _flags(rows: np.ndarray, column: int, name: str, what: str) -> np.ndarray:
+    values = rows[:, column]
+    bad = (values != 0.0) & (values != 1.0)
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise InvalidMessage(f'{what}: {name} is {values[row]!r} in row {row}, expected 0 or 1')
+    return values == 1.0
+
+
+def _check_finite(values: np.ndarray, name: str, what: str) -> None:
+    bad = ~np.isfinite(values)
+    if bad.any():
+        row = int(np.argwhere(bad)[0][0])
+        raise InvalidMessage(f'{what}: {name} in row {row} is {values[bad][0]!r}, expected a finite number')
+
+
+def _check_actions(action: np.ndarray, num_actions: int | None, name: str, what: str) -> None:
+    """Discrete actions are integers in [0, num_actions); NaN is checked by the caller."""
+    if num_actions is None:
+        return
+    bad = (action < 0) | (action >= num_actions) | (action != np.floor(action))
+    if bad.any():
+        row = int(np.argwhere(bad)[0][0])
+        raise InvalidMessage(
+            f'{what}: {name} in row {row} is {action[bad][0]!r}, expected an integer in [0, {num_actions})'
+        )
+
+
+def step_array(batch: StepBatch) -> np.ndarray:
+    """The (N, 6 + K + D) float64 rows of a step batch, as they travel."""
+    count = len(batch.env_index)
+    action = np.asarray(batch.action, dtype=np.float64).reshape(count, -1)
+    observation = np.asarray(batch.observation, dtype=np.float64).reshape(count, -1)
+    scalars = np.column_stack(
+        [batch.env_index, batch.episode, batch.step, batch.reward, batch.terminated, batch.truncated]
+    ).astype(np.float64)
+    return np.hstack([scalars.reshape(count, len(STEP_COLUMNS)), action, observation])
+
+
+def encode_step(batch: StepBatch) -> Float64MultiArray:
+    """Build the step message of a batch."""
+    count = len(batch.env_index)
+    action_size = np.asarray(batch.action).reshape(count, -1).shape[1] if count else np.shape(batch.action)[-1]
+    obs_size = (
+        np.asarray(batch.observation).reshape(count, -1).shape[1] if count else np.shape(batch.observation)[-1]
+    )
+    rows = step_array(batch) if count else np.empty((0, len(STEP_COLUMNS) + action_size + obs_size))
+    return _message(rows, step_columns_label(action_size, obs_size))
+
+
+def step_from_array(
+    rows: np.ndarray, action_size: int, *, num_envs: int | None = None, num_actions: int | None = None,
+    what: str = 'step message',
+) -> StepBatch:
+    """Validate rows laid out as ``step_array`` gives them and split them into a batch."""
+    env_index = _ids(rows, 0, 'env_index', what, num_envs)
+    episode = _ids(rows, 1, 'episode', what)
+    step = _ids(rows, 2, 'step', what)
+    reward = rows[:, 3]
+    _check_finite(reward, 'reward', what)
+    terminated = _flags(rows, 4, 'terminated', what)
+    truncated = _flags(rows, 5, 'truncated', what)
+    start = len(STEP_COLUMNS)
+    action = rows[:, start:start + action_size]
+    observation = rows[:, start + action_size:]
+    first = step == 0
+    if (~np.isnan(action[first])).any():
+        raise InvalidMessage(f'{what}: action on step 0 must be NaN (no action led to a reset)')
+    if (terminated[first] | truncated[first]).any() or (reward[first] != 0).any():
+        raise InvalidMessage(f'{what}: step 0 must have reward 0 and neither terminated nor truncated')
+    _check_finite(action[~first], 'action', what)
+    _check_actions(action[~first], num_actions, 'action', what)
+    _check_finite(observation, 'obs', what)
+    return StepBatch(env_index, episode, step, reward, terminated, truncated, action, observation, rows)
+
+
+def decode_step(
+    msg: Float64MultiArray, *, num_envs: int | None = None, num_actions: int | None = None
+) -> StepBatch:
+    """Parse and validate a step message.
+
+    :param num_envs: when given, env_index must be below it.
+    :param num_actions: when given, actions must be integers below it.
+    :raises InvalidMessage: naming the field and value that break the layout.
+    """
+    what = 'step message'
+    rows, (action_size, _) = _rows(msg, STEP_COLUMNS, ('action', 'obs'), what)
+    return step_from_array(rows, action_size, num_envs=num_envs, num_actions=num_actions, what=what)
+
+
+def encode_action(batch: ActionBatch) -> Float64MultiArray:
+    """Build the action message answering some rows of a step batch."""
+    count = len(batch.env_index)
+    action = np.asarray(batch.action, dtype=np.float64).reshape(count, -1) if count else np.empty((0, 1))
+    ids = np.column_stack([batch.env_index, batch.episode, batch.step]).astype(np.float64).reshape(count, 3)
+    return _message(np.hstack([ids, action]), action_columns_label(action.shape[1]))
+
+
+def decode_action(
+    msg: Float64MultiArray, *, num_envs: int | None = None, num_actions: int | None = None
+) -> ActionBatch:
+    """Parse and validate an action message.
+
+    :raises InvalidMessage: naming the field and value that break the layout.
+    """
+    what = 'action message'
+    rows, _ = _rows(msg, ACTION_COLUMNS, ('action',), what)
+    env_index = _ids(rows, 0, 'env_index', what, num_envs)
+    episode = _ids(rows, 1, 'episode', what)
+    step = _ids(rows, 2, 'step', what)
+    action = rows[:, len(ACTION_COLUMNS):]
+    _check_finite(action, 'action', what)
+    _check_actions(action, num_actions, 'action', what)
+    return ActionBatch(env_index, episode, step, action)
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    """What a learner (or a bag reader) needs to know about the env behind a step topic.
+
+    Published once, latched (transient local), as JSON in a ``std_msgs/String`` on
+    ``/rl/env_info``; a bag that records it names its env.
+    """
+
+    env: str
+    num_envs: int
+    observation_size: int
+    action_size: int = 1
+    num_actions: int | None = None
+    num_states: int | None = None
+    max_episode_steps: int | None = None
+    seed: int | None = None
+    options: dict = field(default_factory=dict)
+
+
+def encode_env_info(info: EnvInfo) -> String:
+    return String(data=json.dumps(asdict(info), sort_keys=True))
+
+
+def decode_env_info(msg: String) -> EnvInfo:
+    """Parse the env description.
+
+    :raises InvalidMessage: when it is not the JSON object EnvInfo describes.
+    """
+    try:
+        fields = json.loads(msg.data)
+        return EnvInfo(**fields)
+    except (json.JSONDecodeError, TypeError) as error:
+        raise InvalidMessage(f'env_info message: {error}: {msg.data[:200]!r}') from None

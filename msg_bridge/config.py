@@ -1,0 +1,81 @@
+"""Typed configuration shared by the pure cores, the nodes and the command lines.
+
+A core declares its settings as a dataclass whose fields come from ``option``;
+the field's metadata carries the help text and the allowed range, so the same
+declaration validates a config built in-process and declares (with
+descriptors and ranges) the ROS parameters of the node that hosts the core.
+This module imports nothing from ROS.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from msg_bridge.errors import ConfigError
+
+__all__ = ['option', 'validate', 'describe']
+
+
+def option(
+    default: Any,
+    help: str,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    """A config field with its help text and allowed range (inclusive)."""
+    metadata = {'help': help, 'low': low, 'high': high, 'choices': choices}
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def describe(field: dataclasses.Field) -> str:
+    """The allowed values of a field, as an error message or a descriptor shows them."""
+    meta = field.metadata
+    if meta.get('choices'):
+        return 'one of ' + ', '.join(meta['choices'])
+    low, high = meta.get('low'), meta.get('high')
+    if low is not None and high is not None:
+        return f'in [{low}, {high}]'
+    if low is not None:
+        return f'>= {low}'
+    if high is not None:
+        return f'<= {high}'
+    return f'a {field.type}'
+
+
+def _bad(value: Any, field: dataclasses.Field) -> bool:
+    meta = field.metadata
+    if meta.get('choices'):
+        return value not in meta['choices']
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    if isinstance(value, float) and not math.isfinite(value):
+        return True
+    low, high = meta.get('low'), meta.get('high')
+    return (low is not None and value < low) or (high is not None and value > high)
+
+
+def validate(config: Any) -> None:
+    """Raise ConfigError naming the first field outside its range or of the wrong type.
+
+    Call it from ``__post_init__``.
+    """
+    for field in dataclasses.fields(config):
+        if 'help' not in field.metadata:
+            continue
+        value = getattr(config, field.name)
+        expected = type(field.default)
+        if expected is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+            object.__setattr__(config, field.name, value)
+        if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
+            raise ConfigError(
+                f'{type(config).__name__}.{field.name} = {value!r}: expected a {expected.__name__}'
+            )
+        if _bad(value, field):
+            raise ConfigError(
+                f'{type(config).__name__}.{field.name} = {value!r}: must be {describe(field)}'
+            )

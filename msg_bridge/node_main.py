@@ -1,0 +1,64 @@
+"""The one ``main()`` shape every ros2_rl node uses.
+
+It initialises rclpy, builds the node (a ConfigError there prints one line
+naming the parameter and exits with status 2, no traceback), spins it on the
+EventsExecutor (the fastest executor in the Jazzy wheels, see
+bench/closed_loop.py), and on SIGINT, SIGTERM or an external shutdown lets
+the node finish (``node.close()``: save tables, close bags) before it exits.
+
+The loop calls ``spin_once`` with a short timeout rather than ``spin()``: in
+the Jazzy wheels the EventsExecutor's ``spin()`` busy-waits at 100% CPU and
+never returns on SIGINT, while ``spin_once`` sleeps and lets shutdown through.
+A node ends its own run by setting ``node.finished``.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from collections.abc import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+from msg_bridge.errors import ConfigError, PolicyFileError
+
+__all__ = ['run_node']
+
+SPIN_TIMEOUT = 0.1
+
+
+def _interrupt(signum: int, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def run_node(build: Callable[[], Node], args: list[str] | None = None) -> int:
+    """Run a node until a signal, an external shutdown or ``node.finished``; returns the exit status."""
+    # Python's own handlers, not rclpy's: the context stays valid until close() has
+    # logged, saved and published its last words.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
+    node = None
+    try:
+        node = build()
+        executor = EventsExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not getattr(node, 'finished', False):
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+    except (ConfigError, PolicyFileError) as error:
+        print(f'error: {error}', file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, 'close', None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

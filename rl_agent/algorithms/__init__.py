@@ -1,0 +1,63 @@
+"""Pure numpy learners and planners (no ROS here), and the registry the learner node picks from.
+
+Every algorithm offers the same small face: ``act(observation, explore)``
+gives one action per row, ``update(transitions)`` learns and returns flat
+metrics, ``state()`` / ``load_state(arrays)`` give and take the arrays that a
+policy file stores. ``ALGORITHMS`` maps the ``algorithm`` parameter to the
+config class and a builder taking the env description.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from msg_bridge.codec import EnvInfo
+from msg_bridge.errors import ConfigError
+from msg_bridge.transitions import Transitions
+from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
+
+__all__ = ['Agent', 'AlgorithmEntry', 'ALGORITHMS', 'algorithm_entry']
+
+
+class Agent(Protocol):
+    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray: ...
+
+    def update(self, batch: Transitions) -> dict[str, float]: ...
+
+    def state(self) -> dict[str, np.ndarray]: ...
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None: ...
+
+    def metadata(self) -> dict: ...
+
+
+@dataclass(frozen=True)
+class AlgorithmEntry:
+    config: type
+    build: Callable[[EnvInfo, Any], Agent]
+
+
+def _tabular(info: EnvInfo, algorithm: str) -> tuple[int, int]:
+    if info.num_states is None or info.num_actions is None:
+        raise ConfigError(
+            f'algorithm {algorithm!r} needs a discrete state index and discrete actions, '
+            f'env {info.env!r} has num_states={info.num_states}, num_actions={info.num_actions}'
+        )
+    return info.num_states, info.num_actions
+
+
+ALGORITHMS: dict[str, AlgorithmEntry] = {
+    'q_learning': AlgorithmEntry(
+        QLearningConfig, lambda info, config: QLearning(*_tabular(info, 'q_learning'), config)
+    ),
+}
+
+
+def algorithm_entry(name: str) -> AlgorithmEntry:
+    if name not in ALGORITHMS:
+        raise ConfigError(f'parameter algorithm = {name!r}: must be one of {", ".join(sorted(ALGORITHMS))}')
+    return ALGORITHMS[name]

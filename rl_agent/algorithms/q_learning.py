@@ -1,0 +1,102 @@
+"""Tabular Q-learning, batched over envs, with epsilon-greedy exploration.
+
+The update is the course notes' one,
+Q(s, a) += alpha * (r + gamma * max_a' Q(s', a') - Q(s, a)), where the
+bootstrap term is dropped after ``terminated`` (the MDP ended) and kept after
+``truncated`` (only the time limit ended the episode). A batch may hold the
+same (s, a) several times: their TD errors are averaged, so a batch of N moves
+is one step of size alpha towards their mean target, not N compounded steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from msg_bridge.config import option, validate
+from msg_bridge.transitions import Transitions
+
+__all__ = ['QLearningConfig', 'QLearning', 'epsilon_greedy']
+
+
+@dataclass
+class QLearningConfig:
+    alpha: float = option(0.1, 'learning rate of the TD update', low=0.0, high=1.0)
+    gamma: float = option(0.99, 'discount factor', low=0.0, high=1.0)
+    epsilon_start: float = option(1.0, 'exploration rate at the first step', low=0.0, high=1.0)
+    epsilon_end: float = option(0.05, 'exploration rate after the decay', low=0.0, high=1.0)
+    epsilon_decay_steps: int = option(20_000, 'env steps of the linear decay from start to end', low=0)
+    seed: int = option(0, 'seed of the exploration and tie-breaking generator', low=0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+def epsilon_greedy(q_values: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
+    """Greedy actions with random tie-breaking; a uniform action with probability epsilon.
+
+    :param q_values: (N, A) action values of the N current states.
+    """
+    count, num_actions = q_values.shape
+    best = q_values == q_values.max(axis=1, keepdims=True)
+    # Random tie-breaking: the arg-max of random keys among the best actions.
+    keys = np.where(best, rng.random((count, num_actions)), -1.0)
+    actions = np.argmax(keys, axis=1)
+    explore = rng.random(count) < epsilon
+    actions[explore] = rng.integers(num_actions, size=int(explore.sum()))
+    return actions
+
+
+class QLearning:
+    """Q-table learner over a discrete state index (observation column 0)."""
+
+    def __init__(self, num_states: int, num_actions: int, config: QLearningConfig) -> None:
+        self.config = config
+        self.q_values = np.zeros((num_states, num_actions))
+        self.rng = np.random.default_rng(config.seed)
+        self.steps = 0
+
+    @property
+    def epsilon(self) -> float:
+        config = self.config
+        if config.epsilon_decay_steps == 0:
+            return config.epsilon_end
+        fraction = min(1.0, self.steps / config.epsilon_decay_steps)
+        return config.epsilon_start + fraction * (config.epsilon_end - config.epsilon_start)
+
+    @staticmethod
+    def states(observation: np.ndarray) -> np.ndarray:
+        return observation[:, 0].astype(np.int64)
+
+    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+        q_values = self.q_values[self.states(observation)]
+        return epsilon_greedy(q_values, self.epsilon if explore else 0.0, self.rng)
+
+    def update(self, batch: Transitions) -> dict[str, float]:
+        """One batched TD update; ``steps`` (which drives epsilon) counts the moves seen."""
+        self.steps += len(batch)
+        if not len(batch):
+            return {}
+        states = self.states(batch.observation)
+        actions = batch.action[:, 0].astype(np.int64)
+        next_values = self.q_values[self.states(batch.next_observation)].max(axis=1)
+        target = batch.reward + self.config.gamma * np.where(batch.terminated, 0.0, next_values)
+        td_error = target - self.q_values[states, actions]
+        total = np.zeros_like(self.q_values)
+        count = np.zeros_like(self.q_values)
+        np.add.at(total, (states, actions), td_error)
+        np.add.at(count, (states, actions), 1.0)
+        visited = count > 0
+        self.q_values[visited] += self.config.alpha * total[visited] / count[visited]
+        return {'losses/td_loss': float(np.mean(td_error**2)), 'charts/epsilon': self.epsilon}
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {'q_values': self.q_values}
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        self.q_values = arrays['q_values'].astype(np.float64)
+
+    def metadata(self) -> dict:
+        return {'algorithm': 'q_learning', 'steps': self.steps, 'config': dataclasses.asdict(self.config)}

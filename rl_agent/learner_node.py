@@ -1,0 +1,157 @@
+"""The learner node: steps in, actions out, learning in between.
+
+It waits for the env's description on ``/rl/env_info`` (latched), builds the
+algorithm the ``algorithm`` parameter names, then answers every step message
+with one action message. In ``train`` mode it rebuilds transitions from
+consecutive steps (``msg_bridge.transitions``) and learns from them first; in
+``eval`` mode it loads ``policy_path`` and acts greedily. The policy is saved
+to ``policy_path`` on shutdown, every ``checkpoint_every`` steps, and when
+``max_steps`` is reached (the learner then stops answering, or exits with
+``exit_when_done``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from msg_bridge.codec import ActionBatch, EnvInfo, decode_env_info, decode_step, encode_action
+from msg_bridge.config import option, validate
+from msg_bridge.errors import ConfigError, InvalidMessage
+from msg_bridge.node_main import run_node
+from msg_bridge.params import declare_config
+from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
+from msg_bridge.transitions import TransitionBuilder
+from rl_agent.algorithms import ALGORITHMS, algorithm_entry
+from rl_agent.episode_stats import EpisodeStats
+from rl_agent.policy_file import restore, save_arrays
+
+__all__ = ['LearnerConfig', 'LearnerNode', 'main']
+
+@dataclass
+class LearnerConfig:
+    algorithm: str = option('q_learning', 'learning algorithm', choices=tuple(sorted(ALGORITHMS)))
+    mode: str = option('train', 'train: learn online; eval: act greedily from policy_path',
+                       choices=('train', 'eval'))
+    policy_path: str = option('', 'policy file (.npz + .json): saved in train, loaded in eval; empty: none')
+    max_steps: int = option(0, 'env steps to train for (0: no limit); the policy is saved then', low=0)
+    checkpoint_every: int = option(0, 'save the policy every this many env steps (0: only at the end)', low=0)
+    exit_when_done: bool = option(False, 'exit the process once max_steps is reached')
+    log_every: int = option(200, 'log one line every this many finished episodes', low=1)
+    qos_depth: int = option(100, 'history depth of the step and action topics', low=1, high=100_000)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.mode == 'eval' and not self.policy_path:
+            raise ConfigError('parameter policy_path is empty: eval mode needs a saved policy to load')
+
+
+class LearnerNode(Node):
+    def __init__(self) -> None:
+        super().__init__('learner')
+        self.config = declare_config(self, LearnerConfig)
+        entry = algorithm_entry(self.config.algorithm)
+        self.algorithm_config = declare_config(self, entry.config)
+        self.build_agent = entry.build
+        self.agent = None
+        self.info: EnvInfo | None = None
+        self.builder: TransitionBuilder | None = None
+        self.stats = EpisodeStats()
+        self.done = False
+        self.finished = False  # read by run_node: set once done with exit_when_done
+        self.invalid_steps = 0
+        self.saved_at = 0
+        self.started = time.monotonic()
+        depth = self.config.qos_depth
+        self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
+        self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos())
+        self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth))
+
+    @property
+    def training(self) -> bool:
+        return self.config.mode == 'train' and not self.done
+
+    def on_env_info(self, msg: String) -> None:
+        info = decode_env_info(msg)
+        if self.info is not None:
+            if info != self.info:
+                self.get_logger().warning(f'ignored a different env description: {info}')
+            return
+        self.agent = self.build_agent(info, self.algorithm_config)
+        if self.config.mode == 'eval':
+            restore(self.agent, self.config.policy_path, self.config.algorithm)
+            self.get_logger().info(f'loaded {self.config.policy_path}')
+        self.info = info
+        self.builder = TransitionBuilder(info.action_size)
+        self.get_logger().info(f'{self.config.mode}: {self.config.algorithm} on {info.env} x{info.num_envs}')
+
+    def on_step(self, msg: Float64MultiArray) -> None:
+        if self.info is None or (self.done and self.config.mode == 'train'):
+            return
+        try:
+            batch = decode_step(msg, num_envs=self.info.num_envs, num_actions=self.info.num_actions)
+        except InvalidMessage as error:
+            self.invalid_steps += 1
+            self.get_logger().warning(f'dropped step message ({self.invalid_steps} so far): {error}',
+                                      throttle_duration_sec=5.0)
+            return
+        transitions, new = self.builder.add(batch.rows)
+        if self.training:
+            self.agent.update(transitions)
+        actions = self.agent.act(batch.observation, explore=self.training)
+        self.action_publisher.publish(encode_action(
+            ActionBatch(batch.env_index, batch.episode, batch.step, actions)
+        ))
+        self.account(transitions, new, batch)
+
+    def account(self, transitions, new: np.ndarray, batch) -> None:
+        finished = self.stats.add(transitions)
+        if finished and self.stats.episodes // self.config.log_every != (
+            self.stats.episodes - finished
+        ) // self.config.log_every:
+            self.log_progress()
+        steps = self.stats.steps
+        if self.config.mode != 'train':
+            return
+        every = self.config.checkpoint_every
+        if every and steps - self.saved_at >= every:
+            self.save()
+        if self.config.max_steps and steps >= self.config.max_steps and not self.done:
+            self.done = True
+            self.save()
+            self.get_logger().info(f'training done after {steps} steps')
+            self.finished = self.config.exit_when_done
+
+    def log_progress(self) -> None:
+        elapsed = max(time.monotonic() - self.started, 1e-9)
+        metrics = self.agent.metadata() if self.agent else {}
+        self.get_logger().info(
+            f'episodes={self.stats.episodes} steps={self.stats.steps} '
+            f'mean_return={self.stats.recent_mean():.4g} sps={self.stats.steps / elapsed:.0f} '
+            f'epsilon={getattr(self.agent, "epsilon", 0.0):.3f} updates={metrics.get("steps", 0)}'
+        )
+
+    def save(self) -> None:
+        if self.agent is None or not self.config.policy_path or self.config.mode != 'train':
+            return
+        metadata = {**self.agent.metadata(), 'env': self.info.__dict__}
+        path = save_arrays(self.config.policy_path, self.agent.state(), metadata)
+        self.saved_at = self.stats.steps
+        self.get_logger().info(f'saved policy to {path} at {self.stats.steps} steps')
+
+    def close(self) -> None:
+        if not self.done:
+            self.save()
+        self.log_progress()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(LearnerNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

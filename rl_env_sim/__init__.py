@@ -1,0 +1,1 @@
+"""rl_env_sim: simulated environments and the env_sim node that serves them over ROS 2."""

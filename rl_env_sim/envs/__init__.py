@@ -1,0 +1,53 @@
+"""Pure numpy environments behind one batched interface (no ROS here).
+
+``make_env(name, ...)`` is how nodes and tests build them: ``hallway``,
+``gridworld`` (a named or given text map), or any Gymnasium id.
+"""
+
+from __future__ import annotations
+
+from msg_bridge.errors import ConfigError
+from rl_env_sim.envs.base import BatchEnv, StepResult
+from rl_env_sim.envs.gridworld import GRID_MAPS, gridworld_model
+from rl_env_sim.envs.gym_adapter import gym_model, make_gym_env
+from rl_env_sim.envs.hallway import hallway_model
+from rl_env_sim.envs.tabular import TabularEnv, TabularModel
+
+__all__ = [
+    'BatchEnv', 'StepResult', 'TabularEnv', 'TabularModel', 'make_env',
+    'hallway_model', 'gridworld_model', 'gym_model', 'GRID_MAPS',
+]
+
+HALLWAY_MAX_STEPS = 100
+GRID_MAX_STEPS = 200
+
+
+def _gridworld(options: dict) -> TabularModel:
+    options = dict(options)
+    rows = options.pop('map', 'rooms')
+    if isinstance(rows, str):
+        if rows not in GRID_MAPS:
+            raise ConfigError(f'gridworld map {rows!r}: unknown, use one of {sorted(GRID_MAPS)} or a list of rows')
+        rows = GRID_MAPS[rows]
+    try:
+        return gridworld_model(rows, **options)
+    except TypeError:
+        raise ConfigError(f'gridworld options {options!r}: allowed are map, slip, step_reward, '
+                          'goal_reward, pit_reward') from None
+
+
+def make_env(name: str, num_envs: int = 1, max_episode_steps: int | None = None,
+             options: dict | None = None) -> BatchEnv:
+    """Build N copies of the named env.
+
+    :param max_episode_steps: time limit (truncation); None takes the env's own.
+    :raises ConfigError: for an unknown name or options the env does not take.
+    """
+    options = options or {}
+    if name == 'hallway':
+        if options:
+            raise ConfigError(f'hallway takes no options, got {options!r}')
+        return TabularEnv(hallway_model(), num_envs, max_episode_steps or HALLWAY_MAX_STEPS, name)
+    if name == 'gridworld':
+        return TabularEnv(_gridworld(options), num_envs, max_episode_steps or GRID_MAX_STEPS, name)
+    return make_gym_env(name, num_envs, max_episode_steps, options)

@@ -1,0 +1,87 @@
+"""Any Gymnasium env with a discrete action space, as a BatchEnv.
+
+Toy-text envs that publish their model (``unwrapped.P`` and the start
+distribution: FrozenLake, CliffWalking, Taxi) become a ``TabularEnv``: all N
+copies step at once in numpy and the true model is there for exact
+evaluation. Other envs (CartPole, MountainCar, ...) run as N Gymnasium
+instances stepped in a loop, which is what Gymnasium itself offers.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from msg_bridge.errors import ConfigError
+from rl_env_sim.envs.base import BatchEnv, StepResult
+from rl_env_sim.envs.tabular import TabularEnv, TabularModel
+
+__all__ = ['make_gym_env', 'gym_model', 'GymLoopEnv']
+
+
+def _make(env_id: str, options: dict) -> gym.Env:
+    try:
+        return gym.make(env_id, **options)
+    except gym.error.Error as error:
+        raise ConfigError(f'env {env_id!r} with options {options!r}: {error}') from None
+    except TypeError as error:
+        raise ConfigError(f'env {env_id!r}: bad options {options!r}: {error}') from None
+
+
+def gym_model(env: gym.Env) -> TabularModel | None:
+    """The true model of a toy-text env, or None when it has none."""
+    unwrapped = env.unwrapped
+    outcomes = getattr(unwrapped, 'P', None)
+    initial = getattr(unwrapped, 'initial_state_distrib', None)
+    if outcomes is None or initial is None:
+        return None
+    num_states, num_actions = env.observation_space.n, env.action_space.n
+    table = [[list(outcomes[s][a]) for a in range(num_actions)] for s in range(num_states)]
+    return TabularModel.from_outcomes(table, initial)
+
+
+class GymLoopEnv(BatchEnv):
+    """N Gymnasium instances for envs without a tabular model."""
+
+    def __init__(self, env_id: str, num_envs: int, max_episode_steps: int | None, options: dict) -> None:
+        self.envs = [_make(env_id, options).unwrapped for _ in range(num_envs)]
+        first = self.envs[0]
+        if not isinstance(first.action_space, gym.spaces.Discrete):
+            raise ConfigError(f'env {env_id!r}: action space {first.action_space} is not Discrete')
+        space = first.observation_space
+        if isinstance(space, gym.spaces.Discrete):
+            size = 1
+            self.num_states = int(space.n)
+        else:
+            size = int(np.prod(space.shape))
+        super().__init__(num_envs=num_envs, observation_size=size, num_actions=int(first.action_space.n),
+                         max_episode_steps=max_episode_steps, name=env_id)
+        self._observation = np.zeros((num_envs, size))
+
+    def _reset_rows(self, rows: np.ndarray) -> None:
+        seeds = self.np_random.integers(2**31, size=len(rows))
+        for row, seed in zip(rows, seeds):
+            observation, _ = self.envs[row].reset(seed=int(seed))
+            self._observation[row] = np.asarray(observation, dtype=np.float64).reshape(-1)
+
+    def _observe(self) -> np.ndarray:
+        return self._observation.copy()
+
+    def _transition(self, actions: np.ndarray, active: np.ndarray) -> StepResult:
+        reward = np.zeros(self.num_envs)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        actions = actions.reshape(-1).astype(np.int64)
+        for row in np.flatnonzero(active):
+            observation, reward[row], terminated[row], truncated[row], _ = self.envs[row].step(int(actions[row]))
+            self._observation[row] = np.asarray(observation, dtype=np.float64).reshape(-1)
+        return StepResult(self._observe(), reward, terminated, truncated)
+
+
+def make_gym_env(env_id: str, num_envs: int, max_episode_steps: int | None, options: dict) -> BatchEnv:
+    probe = _make(env_id, options)
+    limit = max_episode_steps or (probe.spec.max_episode_steps if probe.spec else None)
+    model = gym_model(probe)
+    if model is None:
+        return GymLoopEnv(env_id, num_envs, limit, options)
+    return TabularEnv(model, num_envs, limit, env_id)

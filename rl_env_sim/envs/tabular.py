@@ -1,0 +1,103 @@
+"""Tabular MDPs with a known model, stepped for N copies at once in numpy.
+
+A ``TabularModel`` holds every (s, a) as a short list of outcomes (probability,
+next state, reward, terminated), padded to the same length, the form
+Gymnasium's ``P[s][a]`` lists. Stepping N envs draws one uniform number per
+env and picks the outcome from the cumulative probabilities: no Python loop
+over envs. The same arrays give the dense T[s, a, s'] and expected R[s, a]
+that planners and exact evaluation use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rl_env_sim.envs.base import BatchEnv, StepResult
+
+__all__ = ['TabularModel', 'TabularEnv']
+
+
+@dataclass(frozen=True)
+class TabularModel:
+    """Outcome arrays of shape (S, A, M) and the start distribution (S,)."""
+
+    probability: np.ndarray
+    next_state: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    initial: np.ndarray
+
+    @property
+    def num_states(self) -> int:
+        return self.probability.shape[0]
+
+    @property
+    def num_actions(self) -> int:
+        return self.probability.shape[1]
+
+    @classmethod
+    def from_outcomes(cls, outcomes: list[list[list[tuple]]], initial: np.ndarray) -> TabularModel:
+        """Build from ``outcomes[s][a] = [(p, s2, r, terminated), ...]`` (Gymnasium's ``P``)."""
+        num_states, num_actions = len(outcomes), len(outcomes[0])
+        width = max(len(outcomes[s][a]) for s in range(num_states) for a in range(num_actions))
+        shape = (num_states, num_actions, width)
+        probability = np.zeros(shape)
+        next_state = np.zeros(shape, dtype=np.int64)
+        reward = np.zeros(shape)
+        terminated = np.zeros(shape, dtype=bool)
+        for s in range(num_states):
+            for a in range(num_actions):
+                for m, (p, s2, r, done) in enumerate(outcomes[s][a]):
+                    probability[s, a, m], next_state[s, a, m] = p, s2
+                    reward[s, a, m], terminated[s, a, m] = r, done
+        probability /= probability.sum(axis=2, keepdims=True)
+        return cls(probability, next_state, reward, terminated, np.asarray(initial, dtype=np.float64))
+
+    def transition_matrix(self) -> np.ndarray:
+        """Dense T[s, a, s'] over non-terminal continuations (terminal mass is dropped)."""
+        matrix = np.zeros((self.num_states, self.num_actions, self.num_states))
+        s, a, _ = np.indices(self.probability.shape)
+        continuing = np.where(self.terminated, 0.0, self.probability)
+        np.add.at(matrix, (s, a, self.next_state), continuing)
+        return matrix
+
+    def expected_reward(self) -> np.ndarray:
+        """R[s, a] = sum over outcomes of p * r."""
+        return (self.probability * self.reward).sum(axis=2)
+
+
+class TabularEnv(BatchEnv):
+    """N copies of a tabular MDP; the observation is the state index as one float."""
+
+    def __init__(self, model: TabularModel, num_envs: int, max_episode_steps: int | None, name: str) -> None:
+        super().__init__(num_envs=num_envs, observation_size=1, num_actions=model.num_actions,
+                         max_episode_steps=max_episode_steps, name=name)
+        self.model = model
+        self.num_states = model.num_states
+        self._cumulative = np.cumsum(model.probability, axis=2)
+        self._cumulative[..., -1] = 1.0
+        self.state = np.zeros(num_envs, dtype=np.int64)
+
+    def _reset_rows(self, rows: np.ndarray) -> None:
+        self.state[rows] = self.np_random.choice(self.num_states, size=len(rows), p=self.model.initial)
+
+    def _observe(self) -> np.ndarray:
+        return self.state.astype(np.float64)[:, None]
+
+    def _transition(self, actions: np.ndarray, active: np.ndarray) -> StepResult:
+        # Ended rows step too (it is cheaper than masking); the base ignores them.
+        actions = actions.astype(np.int64).reshape(-1)
+        cumulative = self._cumulative[self.state, actions]
+        draw = self.np_random.random(self.num_envs)
+        outcome = (draw[:, None] >= cumulative).sum(axis=1)
+        outcome = np.minimum(outcome, cumulative.shape[1] - 1)
+        index = (self.state, actions, outcome)
+        self.state = self.model.next_state[index]
+        return StepResult(
+            observation=self._observe(),
+            reward=self.model.reward[index].astype(np.float64),
+            terminated=self.model.terminated[index].copy(),
+            truncated=np.zeros(self.num_envs, dtype=bool),
+        )

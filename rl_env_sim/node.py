@@ -1,0 +1,129 @@
+"""The env_sim node: N simulated envs behind the step and action topics.
+
+It publishes the first step of every env on start, then one step message per
+batch step once a learner has answered every env (lockstep, DESIGN rule 5).
+A learner that joins late, or an answer lost on the way, is covered by
+publishing the current step again when a new subscriber appears and after
+``resend_period`` seconds without progress; the repeat is byte-identical, so
+learners and bag readers drop it. ``~/reset`` (std_srvs/Trigger) starts new
+episodes in all envs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+import yaml
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
+
+from msg_bridge.codec import EnvInfo, decode_action, encode_env_info, encode_step
+from msg_bridge.config import option, validate
+from msg_bridge.errors import ConfigError, InvalidMessage
+from msg_bridge.node_main import run_node
+from msg_bridge.params import declare_config
+from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
+from rl_env_sim.envs import make_env
+from rl_env_sim.session import EnvSession
+
+__all__ = ['EnvSimConfig', 'EnvSimNode', 'main']
+
+WATCH_PERIOD = 0.1
+
+
+@dataclass
+class EnvSimConfig:
+    env: str = option('hallway', 'env name: hallway, gridworld or a Gymnasium id such as FrozenLake-v1')
+    num_envs: int = option(1, 'copies of the env stepped together in one message', low=1, high=1_000_000)
+    seed: int = option(0, 'seed of the env generator', low=0)
+    max_episode_steps: int = option(0, 'time limit per episode (truncation); 0 takes the env default', low=0)
+    env_options: str = option('{}', 'env options as a YAML mapping, e.g. "{map_name: 8x8, is_slippery: true}"')
+    resend_period: float = option(1.0, 'seconds without progress before the current step is sent again',
+                                  low=0.01, high=3600.0)
+    qos_depth: int = option(100, 'history depth of the step and action topics', low=1, high=100_000)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    def options(self) -> dict:
+        try:
+            options = yaml.safe_load(self.env_options)
+        except yaml.YAMLError as error:
+            raise ConfigError(f'parameter env_options = {self.env_options!r}: not YAML ({error})') from None
+        if not isinstance(options, dict):
+            raise ConfigError(f'parameter env_options = {self.env_options!r}: expected a mapping')
+        return options
+
+
+class EnvSimNode(Node):
+    def __init__(self) -> None:
+        super().__init__('env_sim')
+        self.config = declare_config(self, EnvSimConfig)
+        config = self.config
+        env = make_env(config.env, config.num_envs, config.max_episode_steps or None, config.options())
+        self.session = EnvSession(env, config.seed)
+        self.info = EnvInfo(
+            env=config.env, num_envs=env.num_envs, observation_size=env.observation_size,
+            action_size=env.action_size, num_actions=env.num_actions, num_states=env.num_states,
+            max_episode_steps=env.max_episode_steps, seed=config.seed, options=config.options(),
+        )
+        self.invalid_actions = 0
+        self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos(config.qos_depth))
+        self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
+        self.create_subscription(Float64MultiArray, ACTION_TOPIC, self.on_action, stream_qos(config.qos_depth))
+        self.create_service(Trigger, '~/reset', self.on_reset)
+        self.info_publisher.publish(encode_env_info(self.info))
+        self.subscribers = 0
+        self.publish(self.session.reset())
+        self.create_timer(WATCH_PERIOD, self.watch)
+        self.get_logger().info(f'serving {json.dumps(self.info.__dict__)}')
+
+    def publish(self, batch) -> None:
+        self.last_message = encode_step(batch)
+        self.last_progress = time.monotonic()
+        self.step_publisher.publish(self.last_message)
+
+    def on_action(self, msg: Float64MultiArray) -> None:
+        try:
+            actions = decode_action(msg, num_envs=self.info.num_envs, num_actions=self.info.num_actions)
+        except InvalidMessage as error:
+            self.invalid_actions += 1
+            self.get_logger().warning(f'dropped action message ({self.invalid_actions} so far): {error}',
+                                      throttle_duration_sec=5.0)
+            return
+        batch = self.session.offer(actions)
+        if batch is not None:
+            self.publish(batch)
+
+    def watch(self) -> None:
+        """Send the current step again to a newly joined subscriber or after a silence."""
+        subscribers = self.step_publisher.get_subscription_count()
+        joined = subscribers > self.subscribers
+        self.subscribers = subscribers
+        if joined or time.monotonic() - self.last_progress > self.config.resend_period:
+            self.last_progress = time.monotonic()
+            self.step_publisher.publish(self.last_message)
+
+    def on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.publish(self.session.reset())
+        response.success = True
+        response.message = f'new episodes in {self.info.num_envs} envs'
+        return response
+
+    def close(self) -> None:
+        stats = self.session.stats
+        self.get_logger().info(
+            f'stopping: {stats.steps} steps, {stats.episodes} episodes, {stats.stale_actions} stale, '
+            f'{stats.duplicate_actions} duplicate and {self.invalid_actions} invalid action messages'
+        )
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(EnvSimNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

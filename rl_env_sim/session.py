@@ -1,0 +1,95 @@
+"""The env side of the closed loop, without ROS: ids, pending actions, lockstep steps.
+
+An ``EnvSession`` owns a BatchEnv and the (episode, step) of each of its N
+envs. It hands out the current ``StepBatch``, takes action rows, and steps all
+N envs once every env has a valid action for its current step. Actions for
+another (episode, step) are stale and a second action for the same step is a
+duplicate (a second learner answering): both are counted and dropped, never
+applied. Episode ids are per env and count up from 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from msg_bridge.codec import ActionBatch, StepBatch
+from rl_env_sim.envs import BatchEnv
+
+__all__ = ['EnvSession', 'SessionStats']
+
+
+@dataclass
+class SessionStats:
+    steps: int = 0
+    """env steps taken (summed over envs)"""
+    episodes: int = 0
+    """episodes started"""
+    stale_actions: int = 0
+    duplicate_actions: int = 0
+
+
+class EnvSession:
+    def __init__(self, env: BatchEnv, seed: int) -> None:
+        self.env = env
+        self.seed = seed
+        self.stats = SessionStats()
+        count = env.num_envs
+        self.episode = np.full(count, -1, dtype=np.int64)
+        self.step = np.zeros(count, dtype=np.int64)
+        self.pending = np.full((count, env.action_size), np.nan)
+        self.has_action = np.zeros(count, dtype=bool)
+        self.current: StepBatch | None = None
+
+    def reset(self) -> StepBatch:
+        """Start a new episode in every env (the first call seeds the env)."""
+        seed = self.seed if self.current is None else None
+        observation = self.env.reset(seed=seed)
+        count = self.env.num_envs
+        self.episode += 1
+        self.step[:] = 0
+        self.stats.episodes += count
+        self.has_action[:] = False
+        self.current = StepBatch(
+            env_index=np.arange(count), episode=self.episode.copy(), step=self.step.copy(),
+            reward=np.zeros(count), terminated=np.zeros(count, dtype=bool),
+            truncated=np.zeros(count, dtype=bool), action=np.full((count, self.env.action_size), np.nan),
+            observation=observation,
+        )
+        return self.current
+
+    def offer(self, actions: ActionBatch) -> StepBatch | None:
+        """Take action rows; return the next step batch once every env has its action."""
+        env = actions.env_index
+        current = (actions.episode == self.episode[env]) & (actions.step == self.step[env])
+        duplicate = current & self.has_action[env]
+        fresh = current & ~duplicate
+        # Within one message, a second row for the same env is a duplicate too.
+        rows = np.flatnonzero(fresh)
+        _, first = np.unique(env[rows], return_index=True)
+        keep = rows[first]
+        self.stats.stale_actions += int((~current).sum())
+        self.stats.duplicate_actions += int(duplicate.sum()) + len(rows) - len(keep)
+        self.pending[env[keep]] = actions.action[keep]
+        self.has_action[env[keep]] = True
+        if not self.has_action.all():
+            return None
+        return self._advance()
+
+    def _advance(self) -> StepBatch:
+        taken = self.pending.copy()
+        result = self.env.step(taken)
+        started = result.started
+        self.episode += started
+        self.step = np.where(started, 0, self.step + 1)
+        self.stats.steps += self.env.num_envs
+        self.stats.episodes += int(started.sum())
+        self.has_action[:] = False
+        taken[started] = np.nan
+        self.current = StepBatch(
+            env_index=np.arange(self.env.num_envs), episode=self.episode.copy(), step=self.step.copy(),
+            reward=result.reward, terminated=result.terminated, truncated=result.truncated,
+            action=taken, observation=result.observation,
+        )
+        return self.current

@@ -1,0 +1,28 @@
+from setuptools import find_packages, setup
+
+PACKAGE = 'ros2_rl'
+EXECUTABLES = {
+    'env_sim': 'rl_env_sim.node:main',
+    'learner': 'rl_agent.learner_node:main',
+}
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test', 'test.*', 'bench', 'bench.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', ['config/env_sim.yaml', 'config/learner.yaml']),
+    ],
+    install_requires=['setuptools', 'numpy', 'PyYAML', 'gymnasium'],
+    zip_safe=True,
+    maintainer='ros2_rl developers',
+    maintainer_email='ros2_rl@example.com',
+    description='Reinforcement learning as ordinary ROS 2 nodes.',
+    license='Apache-2.0',
+    python_requires='>=3.10',
+    entry_points={
+        'console_scripts': [f'{name} = {target}' for name, target in EXECUTABLES.items()],
+    },
+)
