@@ -165,7 +165,7 @@ def _ids(rows: np.ndarray, column: int, name: str, what: str, upper: int | None 
     if bad.any():
         row = int(np.argmax(bad))
         allowed = f'an integer in [0, {upper})' if upper is not None else 'a non-negative integer'
-        raise InvalidMessage(f'{what}: {name} is {values[row]!r} in row {row}, expected {allowed}')
+        raise InvalidMessage(f'{what}: {name} is {float(values[row])!r} in row {row}, expected {allowed}')
     return values.astype(np.int64)
 
 
@@ -174,7 +174,7 @@ def _flags(rows: np.ndarray, column: int, name: str, what: str) -> np.ndarray:
     bad = (values != 0.0) & (values != 1.0)
     if bad.any():
         row = int(np.argmax(bad))
-        raise InvalidMessage(f'{what}: {name} is {values[row]!r} in row {row}, expected 0 or 1')
+        raise InvalidMessage(f'{what}: {name} is {float(values[row])!r} in row {row}, expected 0 or 1')
     return values == 1.0
 
 
@@ -182,7 +182,7 @@ def _check_finite(values: np.ndarray, name: str, what: str) -> None:
     bad = ~np.isfinite(values)
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
-        raise InvalidMessage(f'{what}: {name} in row {row} is {values[bad][0]!r}, expected a finite number')
+        raise InvalidMessage(f'{what}: {name} in row {row} is {float(values[bad][0])!r}, expected a finite number')
 
 
 def _check_actions(action: np.ndarray, num_actions: int | None, name: str, what: str) -> None:
@@ -193,7 +193,7 @@ def _check_actions(action: np.ndarray, num_actions: int | None, name: str, what:
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
         raise InvalidMessage(
-            f'{what}: {name} in row {row} is {action[bad][0]!r}, expected an integer in [0, {num_actions})'
+            f'{what}: {name} in row {row} is {float(action[bad][0])!r}, expected an integer in [0, {num_actions})'
         )
 
 

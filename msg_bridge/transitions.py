@@ -123,6 +123,8 @@ class TransitionBuilder:
         new = newer | ~self.seen[env]
         self.repeated += int((~new).sum())
         fresh = rows[new]
+        if not len(fresh):
+            return pair_rows(fresh, self.action_size), new
         envs = np.unique(env[new])
         known = envs[self.seen[envs]]
         transitions = pair_rows(np.vstack([self.last[known], fresh]), self.action_size)

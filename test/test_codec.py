@@ -1,0 +1,152 @@
+"""The codec: exact round trips of step and action messages, and a named error for every malformed one."""
+
+from __future__ import annotations
+
+import array
+
+import numpy as np
+import pytest
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+
+from msg_bridge.codec import (
+    ActionBatch,
+    EnvInfo,
+    StepBatch,
+    decode_action,
+    decode_env_info,
+    decode_step,
+    encode_action,
+    encode_env_info,
+    encode_step,
+)
+from msg_bridge.errors import InvalidMessage
+
+
+def make_steps(count: int = 5, obs_size: int = 4, action_size: int = 1, seed: int = 0) -> StepBatch:
+    rng = np.random.default_rng(seed)
+    step = rng.integers(0, 50, count)
+    action = rng.integers(0, 3, (count, action_size)).astype(float)
+    action[step == 0] = np.nan
+    started = step == 0
+    return StepBatch(
+        env_index=np.arange(count), episode=rng.integers(0, 2**40, count), step=step,
+        reward=np.where(started, 0.0, rng.normal(size=count)),
+        terminated=~started & (rng.random(count) < 0.3), truncated=~started & (rng.random(count) < 0.3),
+        action=action, observation=rng.normal(size=(count, obs_size)),
+    )
+
+
+def assert_same_steps(left: StepBatch, right: StepBatch) -> None:
+    for name in ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated', 'action', 'observation'):
+        np.testing.assert_array_equal(getattr(left, name), getattr(right, name), err_msg=name)
+
+
+@pytest.mark.parametrize('count,obs_size,action_size', [(1, 1, 1), (5, 4, 1), (1024, 4, 2), (0, 3, 1)])
+def test_step_round_trip_is_exact(count, obs_size, action_size):
+    batch = make_steps(count, obs_size, action_size)
+    decoded = decode_step(encode_step(batch))
+    assert_same_steps(decoded, batch)
+    assert decoded.terminated.dtype == bool and decoded.episode.dtype == np.int64
+
+
+def test_step_layout_is_self_describing():
+    msg = encode_step(make_steps(3, 4))
+    assert [d.label for d in msg.layout.dim] == [
+        'env', 'env_index,episode,step,reward,terminated,truncated,action[1],obs[4]']
+    assert [d.size for d in msg.layout.dim] == [3, 11]
+    assert [d.stride for d in msg.layout.dim] == [33, 11]
+
+
+def test_action_round_trip_is_exact():
+    batch = ActionBatch(np.arange(4), np.array([0, 7, 2**50, 3]), np.array([0, 1, 99, 5]),
+                        np.array([[0.0], [1.0], [3.0], [2.0]]))
+    decoded = decode_action(encode_action(batch), num_envs=4, num_actions=4)
+    for name in ('env_index', 'episode', 'step', 'action'):
+        np.testing.assert_array_equal(getattr(decoded, name), getattr(batch, name))
+
+
+def test_env_info_round_trip():
+    info = EnvInfo(env='FrozenLake-v1', num_envs=8, observation_size=1, num_actions=4, num_states=16,
+                   options={'is_slippery': True})
+    assert decode_env_info(encode_env_info(info)) == info
+
+
+def corrupt(msg: Float64MultiArray, column: int, value: float, row: int = 0) -> Float64MultiArray:
+    width = msg.layout.dim[1].size
+    data = np.frombuffer(msg.data, dtype=np.float64).copy()
+    data[row * width + column] = value
+    msg.data = array.array('d', data.tobytes())
+    return msg
+
+
+def step_message(**changes) -> Float64MultiArray:
+    batch = make_steps(3, 2)
+    batch = StepBatch(**{**{k: getattr(batch, k) for k in batch.__dataclass_fields__ if k != 'rows'}, **changes})
+    return encode_step(batch)
+
+
+@pytest.mark.parametrize('column,value,field', [
+    (0, -1.0, 'env_index'), (0, 0.5, 'env_index'), (1, np.nan, 'episode'), (2, 2.0**60, 'step'),
+    (3, np.nan, 'reward'), (3, np.inf, 'reward'), (4, 0.5, 'terminated'), (5, 2.0, 'truncated'),
+    (7, np.nan, 'obs'), (8, -np.inf, 'obs'),
+])
+def test_step_decode_names_the_bad_field(column, value, field):
+    msg = corrupt(step_message(step=np.array([3, 4, 5])), column, value)
+    with pytest.raises(InvalidMessage, match=field):
+        decode_step(msg)
+
+
+def test_step_decode_rejects_out_of_range_env_and_action():
+    msg = step_message(step=np.array([3, 4, 5]), action=np.array([[0.0], [1.0], [7.0]]))
+    with pytest.raises(InvalidMessage, match=r'action in row 2 is 7.0, expected an integer in \[0, 4\)'):
+        decode_step(msg, num_actions=4)
+    with pytest.raises(InvalidMessage, match=r'env_index is 2.0 in row 2'):
+        decode_step(msg, num_envs=2)
+
+
+def test_step_decode_rejects_a_nan_action_after_step_0_and_an_action_on_step_0():
+    msg = step_message(step=np.array([3, 4, 5]), action=np.array([[0.0], [np.nan], [1.0]]))
+    with pytest.raises(InvalidMessage, match='action in row 1 is nan'):
+        decode_step(msg)
+    msg = step_message(step=np.array([0, 4, 5]), action=np.array([[1.0], [0.0], [1.0]]),
+                       reward=np.zeros(3), terminated=np.zeros(3, bool), truncated=np.zeros(3, bool))
+    with pytest.raises(InvalidMessage, match='step 0 must be NaN'):
+        decode_step(msg)
+
+
+@pytest.mark.parametrize('mutate,field', [
+    (lambda m: m.layout.dim.pop(), 'dimensions'),
+    (lambda m: setattr(m.layout.dim[0], 'label', 'rows'), r'dim\[0\].label'),
+    (lambda m: setattr(m.layout.dim[1], 'label', 'a,b,c'), r'dim\[1\].label'),
+    (lambda m: setattr(m.layout.dim[1], 'label', m.layout.dim[1].label.replace('obs[2]', 'obs[3]')),
+     r'dim\[1\].size'),
+    (lambda m: setattr(m.layout.dim[0], 'size', 4), 'strides'),
+    (lambda m: setattr(m.layout, 'data_offset', 1), 'data_offset'),
+    (lambda m: setattr(m, 'data', m.data[:-1]), 'data has'),
+])
+def test_step_decode_rejects_a_broken_layout(mutate, field):
+    msg = step_message(step=np.array([3, 4, 5]))
+    mutate(msg)
+    with pytest.raises(InvalidMessage, match=field):
+        decode_step(msg)
+
+
+def test_action_decode_rejects_bad_rows():
+    msg = encode_action(ActionBatch(np.arange(2), np.zeros(2, int), np.ones(2, int), np.array([[1.0], [5.0]])))
+    with pytest.raises(InvalidMessage, match=r'action message: action in row 1 is 5.0'):
+        decode_action(msg, num_actions=2)
+    with pytest.raises(InvalidMessage, match='step message: layout'):
+        decode_step(msg)
+    bad = Float64MultiArray()
+    bad.layout.dim = [MultiArrayDimension(label='env', size=1, stride=4),
+                      MultiArrayDimension(label='env_index,episode,step,action[1]', size=4, stride=4)]
+    bad.data = array.array('d', [0.0, 0.0, 0.0, np.nan])
+    with pytest.raises(InvalidMessage, match='action in row 0 is nan'):
+        decode_action(bad)
+
+
+def test_env_info_decode_rejects_junk():
+    with pytest.raises(InvalidMessage, match='env_info'):
+        decode_env_info(String(data='{"env": 1, "bogus": 2}'))
+    with pytest.raises(InvalidMessage, match='env_info'):
+        decode_env_info(String(data='not json'))

@@ -1,0 +1,136 @@
+"""The batched envs: the hallway and grid worlds as specified, the Gymnasium adapter's true model."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from msg_bridge.codec import ActionBatch
+from msg_bridge.errors import ConfigError
+from rl_env_sim.envs import make_env
+from rl_env_sim.envs.hallway import LEFT, RIGHT
+from rl_env_sim.session import EnvSession
+
+
+def test_hallway_follows_the_course_notes():
+    env = make_env('hallway', 2)
+    assert env.reset(seed=0)[:, 0].tolist() == [0, 0]
+    result = env.step(np.array([LEFT, RIGHT]))
+    assert result.reward.tolist() == [1.0, 0.0]
+    assert result.terminated.tolist() == [True, False]
+    assert result.observation[1, 0] == 1
+    for state in range(2, 10):
+        result = env.step(np.array([RIGHT, RIGHT]))
+        assert result.observation[1, 0] == state and result.reward[1] == 0
+    result = env.step(np.array([RIGHT, RIGHT]))
+    assert result.observation[1, 0] == 10 and result.reward[1] == 1000 and result.terminated[1]
+    result = env.step(np.array([LEFT, LEFT]))  # env 1 restarts: reward 0, state 0, flagged as started
+    assert result.started[1] and result.observation[1, 0] == 0 and result.reward[1] == 0
+
+
+def test_hallway_left_from_a_middle_state_moves_back():
+    env = make_env('hallway', 1)
+    env.reset(seed=0)
+    env.step(np.array([RIGHT]))
+    env.step(np.array([RIGHT]))
+    result = env.step(np.array([LEFT]))
+    assert result.observation[0, 0] == 1 and result.reward[0] == 0 and not result.terminated[0]
+
+
+def test_gridworld_walls_goal_pit_and_slip():
+    env = make_env('gridworld', 1, options={'map': ['S#G', '.P.'], 'slip': 0.0})
+    model = env.model
+    # From S (cell 0): right bumps the wall (stay), down goes to cell 3.
+    assert model.next_state[0, 2, 0] == 0 and model.next_state[0, 1, 0] == 3
+    # From cell 3, right is the pit: reward -1, episode ends.
+    assert model.next_state[3, 2, 0] == 4 and model.reward[3, 2, 0] == -1 and model.terminated[3, 2, 0]
+    slippery = make_env('gridworld', 1, options={'map': ['S.G'], 'slip': 0.2}).model
+    np.testing.assert_allclose(slippery.probability[1, 2, :3], [0.8, 0.1, 0.1])
+    assert slippery.reward[1, 2, 0] == 1.0
+
+
+def test_gridworld_map_errors_name_the_problem():
+    with pytest.raises(ConfigError, match=r"row 1 '.x.': unknown cells \['x'\]"):
+        make_env('gridworld', 1, options={'map': ['S..', '.x.']})
+    with pytest.raises(ConfigError, match='unknown, use one of'):
+        make_env('gridworld', 1, options={'map': 'nowhere'})
+    with pytest.raises(ConfigError, match='slip'):
+        make_env('gridworld', 1, options={'map': 'corridor', 'slip': 2.0})
+
+
+@pytest.mark.parametrize('env_id', ['FrozenLake-v1', 'CliffWalking-v1', 'Taxi-v4'])
+def test_gym_adapter_exposes_the_true_model(env_id):
+    env = make_env(env_id, 3)
+    reference = gym.make(env_id).unwrapped
+    for state in range(0, env.num_states, 7):
+        for action in range(env.num_actions):
+            outcomes = reference.P[state][action]
+            expected = {}
+            for probability, next_state, reward, done in outcomes:
+                key = (next_state, reward, done)
+                expected[key] = expected.get(key, 0.0) + probability
+            got = {}
+            for m in range(env.model.probability.shape[2]):
+                if env.model.probability[state, action, m] > 0:
+                    key = (env.model.next_state[state, action, m], env.model.reward[state, action, m],
+                           env.model.terminated[state, action, m])
+                    got[key] = got.get(key, 0.0) + env.model.probability[state, action, m]
+            assert got.keys() == expected.keys()
+            for key in got:
+                assert got[key] == pytest.approx(expected[key])
+
+
+def test_tabular_env_steps_all_copies_with_the_model_frequencies():
+    env = make_env('FrozenLake-v1', 20_000)
+    env.reset(seed=1)
+    result = env.step(np.full(20_000, 2))  # right from the start state 0, slippery
+    frequencies = np.bincount(result.observation[:, 0].astype(int), minlength=16) / 20_000
+    assert frequencies[[0, 1, 4]] == pytest.approx([1 / 3, 1 / 3, 1 / 3], abs=0.02)
+
+
+def test_time_limit_truncates_and_not_terminates():
+    env = make_env('hallway', 1, max_episode_steps=3)
+    env.reset(seed=0)
+    flags = [env.step(np.array([RIGHT])) for _ in range(3)]
+    assert [f.truncated[0] for f in flags] == [False, False, True]
+    assert not any(f.terminated[0] for f in flags)
+
+
+def test_same_seed_same_run():
+    runs = []
+    for _ in range(2):
+        env = make_env('FrozenLake-v1', 8)
+        env.reset(seed=5)
+        runs.append(np.concatenate([env.step(np.full(8, 1)).observation for _ in range(20)]))
+    np.testing.assert_array_equal(*runs)
+
+
+def test_cartpole_runs_through_the_loop_adapter():
+    env = make_env('CartPole-v1', 3)
+    assert env.reset(seed=0).shape == (3, 4) and env.model is None and env.max_episode_steps == 500
+    result = env.step(np.array([0, 1, 0]))
+    assert result.reward.tolist() == [1.0, 1.0, 1.0]
+
+
+def test_unknown_env_is_a_config_error():
+    with pytest.raises(ConfigError, match="env 'NoSuchEnv-v0'"):
+        make_env('NoSuchEnv-v0', 1)
+
+
+def test_session_drops_stale_and_duplicate_actions_and_steps_in_lockstep():
+    session = EnvSession(make_env('hallway', 2), seed=0)
+    first = session.reset()
+
+    def answer(envs, episode, step, action=RIGHT):
+        count = len(envs)
+        return ActionBatch(np.array(envs), np.full(count, episode), np.full(count, step), np.full((count, 1), action))
+
+    assert session.offer(answer([0], 0, 0)) is None          # env 1 has no action yet
+    assert session.offer(answer([0], 0, 0)) is None          # a second answer: duplicate
+    assert session.offer(answer([1], 0, 5)) is None          # answers a step that is not current: stale
+    batch = session.offer(answer([1], 0, 0))
+    assert batch is not None and batch.step.tolist() == [1, 1]
+    assert session.stats.duplicate_actions == 1 and session.stats.stale_actions == 1
+    assert first.step.tolist() == [0, 0] and np.isnan(first.action).all()
+    assert batch.action[:, 0].tolist() == [RIGHT, RIGHT]

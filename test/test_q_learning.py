@@ -1,0 +1,154 @@
+"""Tabular Q-learning, transitions pairing, planning and the policy file format."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from msg_bridge.codec import StepBatch, step_array
+from msg_bridge.config import option, validate
+from msg_bridge.errors import ConfigError, PolicyFileError
+from msg_bridge.transitions import TransitionBuilder, Transitions, pair_rows
+from rl_agent.algorithms.planning import evaluate_policy, greedy, start_value, value_iteration
+from rl_agent.algorithms.q_learning import QLearning, QLearningConfig, epsilon_greedy
+from rl_agent.policy_file import load_arrays, restore, save_arrays
+from rl_env_sim.envs import make_env
+
+
+def one_move(state, action, reward, next_state, terminated=False, truncated=False) -> Transitions:
+    return Transitions(
+        np.array([[float(state)]]), np.array([[float(action)]]), np.array([reward]), np.array([[float(next_state)]]),
+        np.array([terminated]), np.array([truncated]), np.zeros(1, np.int64), np.zeros(1, np.int64),
+    )
+
+
+def test_q_update_bootstraps_after_truncated_but_not_after_terminated():
+    agent = QLearning(3, 2, QLearningConfig(alpha=1.0, gamma=0.5))
+    agent.q_values[1] = [4.0, 2.0]
+    agent.update(one_move(0, 1, 1.0, 1, truncated=True))
+    assert agent.q_values[0, 1] == 1.0 + 0.5 * 4.0
+    agent.update(one_move(0, 0, 1.0, 1, terminated=True))
+    assert agent.q_values[0, 0] == 1.0
+
+
+def test_q_update_averages_repeats_of_one_pair_in_a_batch():
+    agent = QLearning(2, 1, QLearningConfig(alpha=0.5, gamma=0.0))
+    batch = Transitions.concatenate([one_move(0, 0, 2.0, 1), one_move(0, 0, 4.0, 1)])
+    agent.update(batch)
+    assert agent.q_values[0, 0] == pytest.approx(0.5 * 3.0)
+
+
+def test_epsilon_decays_linearly_and_ties_break_at_random():
+    config = QLearningConfig(epsilon_start=1.0, epsilon_end=0.1, epsilon_decay_steps=100)
+    agent = QLearning(1, 4, config)
+    agent.steps = 50
+    assert agent.epsilon == pytest.approx(0.55)
+    agent.steps = 500
+    assert agent.epsilon == pytest.approx(0.1)
+    actions = epsilon_greedy(np.zeros((4000, 4)), 0.0, np.random.default_rng(0))
+    assert np.bincount(actions, minlength=4) / 4000 == pytest.approx([0.25] * 4, abs=0.03)
+    assert (epsilon_greedy(np.array([[0.0, 1.0, 0.0]] * 50), 0.0, np.random.default_rng(0)) == 1).all()
+
+
+def test_q_learning_in_process_solves_frozenlake():
+    env = make_env('FrozenLake-v1', 64)
+    model = env.model
+    agent = QLearning(16, 4, QLearningConfig(epsilon_decay_steps=50_000, seed=1))
+    builder = TransitionBuilder()
+    observation = env.reset(seed=1)
+    episode, step = np.zeros(64, np.int64), np.zeros(64, np.int64)
+    rows = step_array(StepBatch(np.arange(64), episode, step, np.zeros(64), np.zeros(64, bool),
+                                np.zeros(64, bool), np.full((64, 1), np.nan), observation))
+    for _ in range(200_000 // 64):
+        agent.update(builder.add(rows)[0])
+        actions = agent.act(rows[:, 7:])
+        result = env.step(actions)
+        episode, step = episode + result.started, np.where(result.started, 0, step + 1)
+        taken = np.where(result.started, np.nan, actions.astype(float))[:, None]
+        rows = step_array(StepBatch(np.arange(64), episode, step, result.reward, result.terminated,
+                                    result.truncated, taken, result.observation))
+    transition, reward = model.transition_matrix(), model.expected_reward()
+    optimal = start_value(value_iteration(transition, reward, 0.99).values, model.initial)
+    learned = start_value(evaluate_policy(transition, reward, greedy(agent.q_values), 0.99), model.initial)
+    assert learned >= 0.95 * optimal
+
+
+def rows_of(env, episode, step, reward, action, obs, terminated=0, truncated=0):
+    return [env, episode, step, reward, terminated, truncated, action, obs]
+
+
+def test_pairing_links_consecutive_steps_only_within_an_episode():
+    rows = np.array([
+        rows_of(0, 0, 0, 0, np.nan, 5), rows_of(0, 0, 1, 1, 1, 6), rows_of(0, 0, 2, 2, 0, 7, terminated=1),
+        rows_of(0, 1, 0, 0, np.nan, 5), rows_of(1, 0, 0, 0, np.nan, 9), rows_of(1, 0, 2, 3, 1, 8),
+        rows_of(0, 0, 1, 1, 1, 6),  # a republished duplicate
+    ], dtype=float)
+    transitions = pair_rows(rows[np.random.default_rng(0).permutation(len(rows))], 1)
+    assert transitions.observation[:, 0].tolist() == [5, 6]
+    assert transitions.next_observation[:, 0].tolist() == [6, 7]
+    assert transitions.terminated.tolist() == [False, True]
+
+
+def test_builder_pairs_across_batches_and_ignores_repeats():
+    builder = TransitionBuilder()
+    first = np.array([rows_of(0, 0, 0, 0, np.nan, 1), rows_of(1, 0, 0, 0, np.nan, 2)], dtype=float)
+    second = np.array([rows_of(0, 0, 1, 1, 0, 3), rows_of(1, 1, 0, 0, np.nan, 4)], dtype=float)
+    assert len(builder.add(first)[0]) == 0
+    transitions, new = builder.add(second)
+    assert transitions.observation[:, 0].tolist() == [1] and new.all()
+    again, new = builder.add(second)
+    assert len(again) == 0 and not new.any() and builder.repeated == 2
+
+
+def test_value_iteration_matches_a_direct_solve_on_the_hallway():
+    model = make_env('hallway', 1).model
+    transition, reward = model.transition_matrix(), model.expected_reward()
+    result = value_iteration(transition, reward, 0.9, tolerance=1e-12)
+    assert result.converged
+    policy = greedy(result.q_values)
+    np.testing.assert_allclose(evaluate_policy(transition, reward, policy, 0.9), result.values, atol=1e-9)
+    assert result.values[0] == pytest.approx(1000 * 0.9**9)
+
+
+def test_policy_file_round_trip_and_refusals(tmp_path):
+    agent = QLearning(4, 2, QLearningConfig())
+    agent.q_values[:] = np.arange(8).reshape(4, 2)
+    save_arrays(tmp_path / 'q', agent.state(), agent.metadata())
+    other = QLearning(4, 2, QLearningConfig())
+    restore(other, tmp_path / 'q', 'q_learning')
+    np.testing.assert_array_equal(other.q_values, agent.q_values)
+    with pytest.raises(PolicyFileError, match=r"shape \[4, 2\], this env needs \[5, 2\]"):
+        restore(QLearning(5, 2, QLearningConfig()), tmp_path / 'q', 'q_learning')
+    with pytest.raises(PolicyFileError, match="holds a 'q_learning' policy"):
+        restore(other, tmp_path / 'q', 'model_based')
+    (tmp_path / 'q.npz').write_bytes((tmp_path / 'q.npz').read_bytes()[:40])
+    with pytest.raises(PolicyFileError, match='q.npz: unreadable or truncated'):
+        load_arrays(tmp_path / 'q')
+    metadata = json.loads((tmp_path / 'q.json').read_text())
+    (tmp_path / 'q.json').write_text(json.dumps({**metadata, 'format_version': 99}))
+    with pytest.raises(PolicyFileError, match='format_version is 99'):
+        load_arrays(tmp_path / 'q')
+    with pytest.raises(PolicyFileError, match='no such file'):
+        load_arrays(tmp_path / 'missing')
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ConfigError, match=r'QLearningConfig.gamma = 1.5: must be in \[0.0, 1.0\]'):
+        QLearningConfig(gamma=1.5)
+    with pytest.raises(ConfigError, match=r'QLearningConfig.epsilon_decay_steps = 0.5: expected a int'):
+        QLearningConfig(epsilon_decay_steps=0.5)
+    assert QLearningConfig(alpha=1).alpha == 1.0
+
+    from dataclasses import dataclass
+
+    @dataclass
+    class Choice:
+        mode: str = option('a', 'a mode', choices=('a', 'b'))
+
+        def __post_init__(self):
+            validate(self)
+
+    with pytest.raises(ConfigError, match='Choice.mode = .c.: must be one of a, b'):
+        Choice(mode='c')
