@@ -138,7 +138,11 @@ class LearnerNode(Node):
     def save(self) -> None:
         if self.agent is None or not self.config.policy_path or self.config.mode != 'train':
             return
-        metadata = {**self.agent.metadata(), 'env': self.info.__dict__}
+        metadata = {
+            **self.agent.metadata(), 'env': self.info.__dict__, 'episodes': self.stats.episodes,
+            'env_steps': self.stats.steps, 'wall_seconds': time.monotonic() - self.started,
+            'recent_mean_return': self.stats.recent_mean(),
+        }
         path = save_arrays(self.config.policy_path, self.agent.state(), metadata)
         self.saved_at = self.stats.steps
         self.get_logger().info(f'saved policy to {path} at {self.stats.steps} steps')

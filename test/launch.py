@@ -1,24 +1,16 @@
-"""Start ros2_rl executables as real OS processes on an isolated DDS domain, and stop them.
+"""An isolated DDS domain per test, and the node launcher the tests share with the demo.
 
 Every test that talks over DDS gets its own ``ROS_DOMAIN_ID`` and
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` through ``ros_environment``.
-``NodeProcess`` writes the child's output to a file, waits on a line or a
-condition with a deadline (never a bare sleep), and at teardown stops the
-child with SIGINT, then SIGKILL, so no process is ever left behind.
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` through ``ros_environment``;
+processes are started and stopped by ``rl_agent.processes.NodeProcess``.
 """
 
 from __future__ import annotations
 
 import itertools
 import os
-import re
-import shutil
-import signal
-import subprocess
-import sys
-import time
-from collections.abc import Callable
-from pathlib import Path
+
+from rl_agent.processes import NodeProcess, executable, wait_until
 
 __all__ = ['ros_environment', 'executable', 'NodeProcess', 'wait_until']
 
@@ -35,87 +27,3 @@ def ros_environment() -> dict[str, str]:
     environment['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'
     environment.pop('ROS_STATIC_PEERS', None)
     return environment
-
-
-def executable(name: str) -> str:
-    """The installed console script (in the venv of the running interpreter)."""
-    candidate = Path(sys.executable).parent / name
-    found = str(candidate) if candidate.exists() else shutil.which(name)
-    if found is None:
-        raise FileNotFoundError(f'executable {name!r} is not installed; run `make test`')
-    return found
-
-
-def wait_until(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.02) -> None:
-    """Poll ``condition`` until it holds; fail the test naming ``what`` after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            raise TimeoutError(f'timed out after {timeout} s waiting for {what}')
-        time.sleep(poll)
-
-
-class NodeProcess:
-    """One node process; its stdout and stderr go to ``log_path``."""
-
-    def __init__(self, command: list[str], environment: dict[str, str], log_path: Path) -> None:
-        self.command = command
-        self.log_path = log_path
-        self._log = open(log_path, 'wb')
-        self.process = subprocess.Popen(
-            command, env=environment, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-        )
-
-    @classmethod
-    def node(cls, name: str, parameters: dict, environment: dict[str, str], log_dir: Path,
-             extra: list[str] | None = None) -> NodeProcess:
-        arguments = [executable(name), *(extra or []), '--ros-args']
-        for key, value in parameters.items():
-            text = str(value).lower() if isinstance(value, bool) else str(value)
-            arguments += ['-p', f'{key}:={text}']
-        log_path = log_dir / f'{name}.log'
-        for number in itertools.count(2):
-            if not log_path.exists():
-                break
-            log_path = log_dir / f'{name}-{number}.log'
-        return cls(arguments, environment, log_path)
-
-    def output(self) -> str:
-        return self.log_path.read_text(errors='replace')
-
-    def wait_for(self, pattern: str, timeout: float) -> re.Match:
-        """Wait for a line of output matching ``pattern``; fail if the process exits first."""
-        regex = re.compile(pattern)
-        found: list[re.Match] = []
-
-        def seen() -> bool:
-            match = regex.search(self.output())
-            if match:
-                found.append(match)
-                return True
-            if self.process.poll() is not None:
-                raise RuntimeError(f'{self.command[0]} exited with {self.process.returncode} before '
-                                   f'{pattern!r}:\n{self.output()[-3000:]}')
-            return False
-
-        wait_until(seen, timeout, f'{pattern!r} in {self.log_path.name}')
-        return found[0]
-
-    def interrupt(self, timeout: float = 2.0) -> float:
-        """SIGINT and wait; returns the seconds it took to exit, or raises if it did not."""
-        start = time.monotonic()
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
-        self.process.wait(timeout=timeout)
-        return time.monotonic() - start
-
-    def stop(self) -> None:
-        """Teardown: SIGINT, then SIGKILL after a grace period."""
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGINT)
-            try:
-                self.process.wait(timeout=3.0)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-        self._log.close()

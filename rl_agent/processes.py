@@ -1,0 +1,106 @@
+"""Node processes started, watched and stopped from Python: the demo's and the tests' launcher.
+
+There is no ``ros2 launch`` on PyPI, so the demo and the integration tests
+start each node as its own OS process. ``NodeProcess`` writes the child's
+output to a file, waits on a line or a condition with a deadline (never a
+bare sleep), and stops the child with SIGINT, then SIGKILL, so no process is
+left behind.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+__all__ = ['NodeProcess', 'wait_until', 'executable']
+
+
+def executable(name: str) -> str:
+    """The installed console script: beside the running interpreter, else on PATH."""
+    candidate = Path(sys.executable).parent / name
+    found = str(candidate) if candidate.exists() else shutil.which(name)
+    if found is None:
+        raise FileNotFoundError(f'executable {name!r} is not installed; run `make test` or `make demo`')
+    return found
+
+
+def wait_until(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.02) -> None:
+    """Poll ``condition`` until it holds; fail the test naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'timed out after {timeout} s waiting for {what}')
+        time.sleep(poll)
+
+
+class NodeProcess:
+    """One node process; its stdout and stderr go to ``log_path``."""
+
+    def __init__(self, command: list[str], environment: dict[str, str], log_path: Path) -> None:
+        self.command = command
+        self.log_path = log_path
+        self._log = open(log_path, 'wb')
+        self.process = subprocess.Popen(
+            command, env=environment, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        )
+
+    @classmethod
+    def node(cls, name: str, parameters: dict, environment: dict[str, str], log_dir: Path,
+             extra: list[str] | None = None) -> NodeProcess:
+        arguments = [executable(name), *(extra or []), '--ros-args']
+        for key, value in parameters.items():
+            text = str(value).lower() if isinstance(value, bool) else str(value)
+            arguments += ['-p', f'{key}:={text}']
+        log_path = log_dir / f'{name}.log'
+        for number in itertools.count(2):
+            if not log_path.exists():
+                break
+            log_path = log_dir / f'{name}-{number}.log'
+        return cls(arguments, environment, log_path)
+
+    def output(self) -> str:
+        return self.log_path.read_text(errors='replace')
+
+    def wait_for(self, pattern: str, timeout: float) -> re.Match:
+        """Wait for a line of output matching ``pattern``; fail if the process exits first."""
+        regex = re.compile(pattern)
+        found: list[re.Match] = []
+
+        def seen() -> bool:
+            match = regex.search(self.output())
+            if match:
+                found.append(match)
+                return True
+            if self.process.poll() is not None:
+                raise RuntimeError(f'{self.command[0]} exited with {self.process.returncode} before '
+                                   f'{pattern!r}:\n{self.output()[-3000:]}')
+            return False
+
+        wait_until(seen, timeout, f'{pattern!r} in {self.log_path.name}')
+        return found[0]
+
+    def interrupt(self, timeout: float = 2.0) -> float:
+        """SIGINT and wait; returns the seconds it took to exit, or raises if it did not."""
+        start = time.monotonic()
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+        self.process.wait(timeout=timeout)
+        return time.monotonic() - start
+
+    def stop(self) -> None:
+        """Teardown: SIGINT, then SIGKILL after a grace period."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(timeout=3.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self._log.close()
