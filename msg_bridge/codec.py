@@ -22,6 +22,7 @@ import numpy as np
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
 from msg_bridge.errors import InvalidMessage
+from msg_bridge.transitions import Transitions
 
 __all__ = [
     'STEP_COLUMNS',
@@ -39,6 +40,15 @@ __all__ = [
     'EnvInfo',
     'encode_env_info',
     'decode_env_info',
+    'BATCH_REQUEST_COLUMNS',
+    'REPLAY_BATCH_COLUMNS',
+    'BatchRequest',
+    'ReplayBatch',
+    'encode_batch_request',
+    'decode_batch_request',
+    'replay_batch_columns_label',
+    'encode_replay_batch',
+    'decode_replay_batch',
 ]
 
 STEP_COLUMNS = ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated')
@@ -100,11 +110,11 @@ def action_columns_label(action_size: int) -> str:
     return ','.join(ACTION_COLUMNS + (f'action[{action_size}]',))
 
 
-def _message(rows: np.ndarray, columns_label: str) -> Float64MultiArray:
+def _message(rows: np.ndarray, columns_label: str, row_label: str = ROW_LABEL) -> Float64MultiArray:
     count, width = rows.shape
     msg = Float64MultiArray()
     msg.layout.dim = [
-        MultiArrayDimension(label=ROW_LABEL, size=count, stride=count * width),
+        MultiArrayDimension(label=row_label, size=count, stride=count * width),
         MultiArrayDimension(label=columns_label, size=width, stride=width),
     ]
     msg.layout.data_offset = 0
@@ -131,12 +141,13 @@ def _parse_columns(label: str, scalars: tuple[str, ...], vectors: tuple[str, ...
     return sizes
 
 
-def _rows(msg: Float64MultiArray, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str):
+def _rows(msg: Float64MultiArray, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str,
+          row_label: str = ROW_LABEL):
     dims = msg.layout.dim
     if len(dims) != 2:
         raise InvalidMessage(f'{what}: layout.dim has {len(dims)} dimensions, expected 2 (env, columns)')
-    if dims[0].label != ROW_LABEL:
-        raise InvalidMessage(f'{what}: layout.dim[0].label is {dims[0].label!r}, expected {ROW_LABEL!r}')
+    if dims[0].label != row_label:
+        raise InvalidMessage(f'{what}: layout.dim[0].label is {dims[0].label!r}, expected {row_label!r}')
     sizes = _parse_columns(dims[1].label, scalars, vectors, what)
     count, width = dims[0].size, dims[1].size
     if width != len(scalars) + sum(sizes):
@@ -318,3 +329,117 @@ def decode_env_info(msg: String) -> EnvInfo:
         return EnvInfo(**fields)
     except (json.JSONDecodeError, TypeError) as error:
         raise InvalidMessage(f'env_info message: {error}: {msg.data[:200]!r}') from None
+
+
+BATCH_REQUEST_COLUMNS = ('client', 'request', 'batch_size')
+"""Columns of the one row of a replay batch request."""
+REPLAY_BATCH_COLUMNS = (
+    'client', 'request', 'slot', 'weight', 'env_index', 'episode', 'reward', 'terminated', 'truncated'
+)
+"""Scalar columns of a replay batch row, before ``action[K]``, ``obs[D]`` and ``next_obs[D]``."""
+REQUEST_ROW_LABEL = 'request'
+TRANSITION_ROW_LABEL = 'transition'
+
+
+@dataclass(frozen=True)
+class BatchRequest:
+    """A learner's request for one mini-batch from the replay node.
+
+    ``client`` is a random id the learner picks once, ``request`` counts its
+    requests, so a learner sharing the reply topic with others keeps only the
+    replies to its own requests.
+    """
+
+    client: int
+    request: int
+    batch_size: int
+
+
+@dataclass(frozen=True)
+class ReplayBatch:
+    """The replay node's answer: sampled transitions, their store slots and importance weights."""
+
+    client: int
+    request: int
+    transitions: Transitions
+    slot: np.ndarray
+    weight: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.slot)
+
+
+def encode_batch_request(request: BatchRequest) -> Float64MultiArray:
+    """Build the one-row request message."""
+    row = np.array([[request.client, request.request, request.batch_size]], dtype=np.float64)
+    return _message(row, ','.join(BATCH_REQUEST_COLUMNS), REQUEST_ROW_LABEL)
+
+
+def decode_batch_request(msg: Float64MultiArray, *, max_batch_size: int | None = None) -> BatchRequest:
+    """Parse and validate a batch request.
+
+    :param max_batch_size: when given, batch_size must not exceed it.
+    :raises InvalidMessage: naming the field and value that break the layout.
+    """
+    what = 'replay request message'
+    rows, _ = _rows(msg, BATCH_REQUEST_COLUMNS, (), what, REQUEST_ROW_LABEL)
+    if len(rows) != 1:
+        raise InvalidMessage(f'{what}: has {len(rows)} rows, expected 1')
+    client, request = _ids(rows, 0, 'client', what)[0], _ids(rows, 1, 'request', what)[0]
+    upper = None if max_batch_size is None else max_batch_size + 1
+    batch_size = _ids(rows, 2, 'batch_size', what, upper)[0]
+    return BatchRequest(int(client), int(request), int(batch_size))
+
+
+def replay_batch_columns_label(action_size: int, observation_size: int) -> str:
+    return ','.join(REPLAY_BATCH_COLUMNS + (
+        f'action[{action_size}]', f'obs[{observation_size}]', f'next_obs[{observation_size}]'
+    ))
+
+
+def encode_replay_batch(batch: ReplayBatch) -> Float64MultiArray:
+    """Build the reply message: a row per sampled transition."""
+    moves = batch.transitions
+    count = len(batch)
+    ids = np.column_stack([
+        np.full(count, batch.client), np.full(count, batch.request), batch.slot, batch.weight,
+        moves.env_index, moves.episode, moves.reward, moves.terminated, moves.truncated,
+    ]).astype(np.float64).reshape(count, len(REPLAY_BATCH_COLUMNS))
+    action_size, observation_size = moves.action.shape[1], moves.observation.shape[1]
+    rows = np.hstack([ids, moves.action, moves.observation, moves.next_observation])
+    return _message(rows, replay_batch_columns_label(action_size, observation_size), TRANSITION_ROW_LABEL)
+
+
+def decode_replay_batch(msg: Float64MultiArray) -> ReplayBatch:
+    """Parse and validate a replay batch reply.
+
+    :raises InvalidMessage: naming the field and value that break the layout.
+    """
+    what = 'replay batch message'
+    rows, (action_size, obs_size, next_size) = _rows(
+        msg, REPLAY_BATCH_COLUMNS, ('action', 'obs', 'next_obs'), what, TRANSITION_ROW_LABEL
+    )
+    if obs_size != next_size:
+        raise InvalidMessage(f'{what}: obs[{obs_size}] and next_obs[{next_size}] differ in size')
+    if not len(rows):
+        raise InvalidMessage(f'{what}: has no rows, expected at least one (an empty store does not answer)')
+    client, request = _ids(rows, 0, 'client', what), _ids(rows, 1, 'request', what)
+    if (client != client[0]).any() or (request != request[0]).any():
+        raise InvalidMessage(f'{what}: rows answer different (client, request) pairs')
+    slot = _ids(rows, 2, 'slot', what)
+    weight = rows[:, 3]
+    _check_finite(weight, 'weight', what)
+    start = len(REPLAY_BATCH_COLUMNS)
+    values = rows[:, 6:]
+    _check_finite(values, 'reward, action, obs and next_obs', what)
+    transitions = Transitions(
+        observation=rows[:, start + action_size:start + action_size + obs_size],
+        action=rows[:, start:start + action_size],
+        reward=rows[:, 6],
+        next_observation=rows[:, start + action_size + obs_size:],
+        terminated=_flags(rows, 7, 'terminated', what),
+        truncated=_flags(rows, 8, 'truncated', what),
+        env_index=_ids(rows, 4, 'env_index', what),
+        episode=_ids(rows, 5, 'episode', what),
+    )
+    return ReplayBatch(int(client[0]), int(request[0]), transitions, slot, weight)

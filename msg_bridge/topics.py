@@ -4,11 +4,16 @@ from __future__ import annotations
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['STEP_TOPIC', 'ACTION_TOPIC', 'ENV_INFO_TOPIC', 'stream_qos', 'latched_qos']
+__all__ = [
+    'STEP_TOPIC', 'ACTION_TOPIC', 'ENV_INFO_TOPIC', 'REPLAY_REQUEST_TOPIC', 'REPLAY_BATCH_TOPIC',
+    'stream_qos', 'latched_qos',
+]
 
 STEP_TOPIC = '/rl/step'
 ACTION_TOPIC = '/rl/action'
 ENV_INFO_TOPIC = '/rl/env_info'
+REPLAY_REQUEST_TOPIC = '/rl/replay/request'
+REPLAY_BATCH_TOPIC = '/rl/replay/batch'
 
 
 def stream_qos(depth: int = 100) -> QoSProfile:
