@@ -1,12 +1,14 @@
 """Pure numpy environments behind one batched interface (no ROS here).
 
 ``make_env(name, ...)`` is how nodes and tests build them: ``hallway``,
-``gridworld`` (a named or given text map), or any Gymnasium id.
+``gridworld`` (a named or given text map), the bandits ``gaussian_bandit``,
+``bernoulli_bandit`` and ``contextual_bandit``, or any Gymnasium id.
 """
 
 from __future__ import annotations
 
 from msg_bridge.errors import ConfigError
+from rl_env_sim.envs.bandits import BANDITS, make_bandit
 from rl_env_sim.envs.base import BatchEnv, StepResult
 from rl_env_sim.envs.gridworld import GRID_MAPS, gridworld_model
 from rl_env_sim.envs.gym_adapter import gym_model, make_gym_env
@@ -50,4 +52,6 @@ def make_env(name: str, num_envs: int = 1, max_episode_steps: int | None = None,
         return TabularEnv(hallway_model(), num_envs, max_episode_steps or HALLWAY_MAX_STEPS, name)
     if name == 'gridworld':
         return TabularEnv(_gridworld(options), num_envs, max_episode_steps or GRID_MAX_STEPS, name)
+    if name in BANDITS:
+        return make_bandit(name, num_envs, max_episode_steps, options)
     return make_gym_env(name, num_envs, max_episode_steps, options)
