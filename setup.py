@@ -4,6 +4,7 @@ PACKAGE = 'ros2_rl'
 EXECUTABLES = {
     'env_sim': 'rl_env_sim.node:main',
     'learner': 'rl_agent.learner_node:main',
+    'replay_buffer': 'rl_agent.replay_node:main',
 }
 
 setup(

@@ -33,7 +33,7 @@ from msg_bridge.transitions import Transitions
 from rl_agent.policy_file import atomic_write
 from rl_agent.sum_tree import SumTree
 
-__all__ = ['ReplayStore', 'SampledBatch', 'REPLAY_FORMAT_VERSION']
+__all__ = ['ReplayStore', 'SampledBatch', 'REPLAY_FORMAT_VERSION', 'stored_sizes']
 
 REPLAY_FORMAT_VERSION = 1
 COLUMNS = tuple(Transitions.__dataclass_fields__)
@@ -217,6 +217,10 @@ class ReplayStore:
         for name, width in (('observation_size', self.observation_size), ('action_size', self.action_size)):
             if metadata.get(name) != width:
                 raise PolicyFileError(f'{path}: {name} is {metadata.get(name)!r}, this store has {width}')
+        for name, width in (('observation', self.observation_size), ('next_observation', self.observation_size),
+                            ('action', self.action_size)):
+            if arrays[name].ndim != 2 or arrays[name].shape[1] != width:
+                raise PolicyFileError(f'{path}: {name} has shape {arrays[name].shape}, expected (n, {width})')
         self.columns = self._allocate()
         self.position = self.size = 0
         if self.tree is not None:
@@ -231,28 +235,38 @@ class ReplayStore:
         self.rng.bit_generator.state = metadata['rng']
 
 
-def _read(path: Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Arrays and metadata of a replay file, checked for completeness."""
+def stored_sizes(path: str | os.PathLike) -> tuple[int, int]:
+    """The (observation_size, action_size) of a replay file, to build a store that can load it.
+
+    :raises PolicyFileError: when the file is not a replay file.
+    """
+    _, metadata = _read(Path(path), columns=())
+    return int(metadata['observation_size']), int(metadata['action_size'])
+
+
+def _read(path: Path, columns: tuple[str, ...] = COLUMNS + ('priority',)) -> tuple[dict[str, np.ndarray], dict]:
+    """The metadata and the named arrays (those present) of a replay file, checked for completeness."""
     try:
         with np.load(path, allow_pickle=False) as archive:
-            arrays = {name: archive[name] for name in archive.files}
+            if _META_KEY not in archive.files:
+                raise PolicyFileError(f'{path}: not a replay file (no {_META_KEY})')
+            raw = archive[_META_KEY].tobytes()
+            arrays = {name: archive[name] for name in columns if name in archive.files}
     except FileNotFoundError:
         raise PolicyFileError(f'{path}: no such file') from None
     except (ValueError, OSError, zipfile.BadZipFile, EOFError) as error:
         raise PolicyFileError(f'{path}: unreadable or truncated ({error})') from None
-    if _META_KEY not in arrays:
-        raise PolicyFileError(f'{path}: not a replay file (no {_META_KEY})')
     try:
-        metadata = json.load(io.BytesIO(arrays.pop(_META_KEY).tobytes()))
+        metadata = json.load(io.BytesIO(raw))
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise PolicyFileError(f'{path}: replay metadata is not valid JSON ({error})') from None
-    version = metadata.get('format_version')
+    version = metadata.get('format_version') if isinstance(metadata, dict) else None
     if version != REPLAY_FORMAT_VERSION:
         raise PolicyFileError(f'{path}: format_version is {version!r}, this build reads {REPLAY_FORMAT_VERSION}')
-    missing = [name for name in COLUMNS if name not in arrays]
+    missing = [name for name in columns if name not in arrays and name != 'priority']
     if missing:
         raise PolicyFileError(f'{path}: replay columns missing: {", ".join(missing)}')
-    lengths = {name: len(arrays[name]) for name in COLUMNS}
-    if len(set(lengths.values())) != 1:
+    lengths = {name: len(arrays[name]) for name in arrays}
+    if len(set(lengths.values())) > 1:
         raise PolicyFileError(f'{path}: replay columns have different lengths {lengths}')
     return arrays, metadata
