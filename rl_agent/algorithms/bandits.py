@@ -1,0 +1,305 @@
+"""Bandit strategies as learner-node agents: epsilon-greedy, UCB1, Thompson sampling and LinUCB.
+
+Every env of a batch is its own bandit problem (``rl_env_sim.envs.bandits``
+draws the arm means per env), so every statistic here has a row per env:
+counts and sums are (N, K), LinUCB's ridge regressions (N, K, F, F). Row i
+of the observation given to ``act`` is env i, as the learner node passes a
+whole step batch in env order; ``update`` finds each move's row by its
+``env_index``. One numpy call then serves N envs, which is what makes the
+2000-run testbed a few seconds in-process and the closed loop one message per
+batch step. Epsilon-greedy, UCB1 and Thompson sampling ignore the
+observation (they are context-free); LinUCB reads it as the context.
+
+``play`` runs a strategy against a batched env in-process (no ROS), for the
+testbed, the benchmark curve and the tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from msg_bridge.codec import EnvInfo
+from msg_bridge.config import option, validate
+from msg_bridge.errors import ConfigError
+from msg_bridge.transitions import Transitions
+from rl_agent.algorithms.q_learning import epsilon_greedy
+
+__all__ = [
+    'EpsilonGreedyConfig', 'UcbConfig', 'ThompsonConfig', 'LinUcbConfig',
+    'EpsilonGreedy', 'Ucb1', 'ThompsonSampling', 'LinUcb', 'BanditRun', 'play',
+    'build_epsilon_greedy', 'build_ucb1', 'build_thompson', 'build_linucb',
+]
+
+
+@dataclass
+class EpsilonGreedyConfig:
+    epsilon: float = option(0.1, 'probability of pulling a uniformly random arm', low=0.0, high=1.0)
+    initial_value: float = option(0.0, 'estimate of an arm never pulled (optimism explores)')
+    seed: int = option(0, 'seed of the exploration and tie-breaking generator', low=0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+@dataclass
+class UcbConfig:
+    exploration: float = option(1.0, 'c in mean + c * sqrt(2 ln t / n); 1 is Auer et al.\'s UCB1',
+                                low=0.0, high=100.0)
+    seed: int = option(0, 'seed of the tie-breaking generator', low=0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+@dataclass
+class ThompsonConfig:
+    posterior: str = option('auto', 'beta: Beta-Bernoulli (rewards 0/1); gaussian: normal prior, known noise; '
+                            'auto: beta on bernoulli_bandit, else gaussian', choices=('auto', 'beta', 'gaussian'))
+    prior_mean: float = option(0.0, 'mean of the Gaussian prior on each arm mean')
+    prior_std: float = option(1.0, 'standard deviation of the Gaussian prior', low=1e-6, high=1e6)
+    noise_std: float = option(1.0, 'reward noise the Gaussian posterior assumes', low=1e-6, high=1e6)
+    seed: int = option(0, 'seed of the posterior sampling generator', low=0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+@dataclass
+class LinUcbConfig:
+    alpha: float = option(1.0, 'width of the confidence bonus alpha * sqrt(x A^-1 x)', low=0.0, high=100.0)
+    ridge: float = option(1.0, 'ridge (prior precision) lambda of each arm\'s regression, A = lambda I + X X^T',
+                          low=1e-6, high=1e6)
+    seed: int = option(0, 'seed of the tie-breaking generator', low=0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+def _greedy(scores: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    return epsilon_greedy(scores, 0.0, rng)
+
+
+class _ArmStatistics:
+    """Pull counts and reward sums per env and arm: all that a context-free strategy needs."""
+
+    algorithm = ''
+
+    def __init__(self, num_envs: int, num_arms: int, config, seed: int) -> None:
+        self.config = config
+        self.counts = np.zeros((num_envs, num_arms))
+        self.sums = np.zeros((num_envs, num_arms))
+        self.rng = np.random.default_rng(seed)
+        self.steps = 0
+
+    def means(self, unpulled: float = 0.0) -> np.ndarray:
+        """Sample mean reward of each arm; ``unpulled`` for arms never pulled."""
+        pulled = self.counts > 0
+        return np.where(pulled, self.sums / np.maximum(self.counts, 1.0), unpulled)
+
+    def _scores(self) -> np.ndarray:
+        """Exploring scores (N, K); the arm with the highest is pulled."""
+        raise NotImplementedError
+
+    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+        """One arm per env; greedy on the sample means when not exploring."""
+        return _greedy(self._scores() if explore else self.means(), self.rng)
+
+    def update(self, batch: Transitions) -> dict[str, float]:
+        self.steps += len(batch)
+        if not len(batch):
+            return {}
+        index = (batch.env_index, batch.action[:, 0].astype(np.int64))
+        np.add.at(self.counts, index, 1.0)
+        np.add.at(self.sums, index, batch.reward)
+        return {'charts/mean_reward': float(batch.reward.mean())}
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {'counts': self.counts, 'sums': self.sums}
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        self.counts = arrays['counts'].astype(np.float64)
+        self.sums = arrays['sums'].astype(np.float64)
+
+    def metadata(self) -> dict:
+        return {'algorithm': self.algorithm, 'steps': self.steps, 'config': dataclasses.asdict(self.config)}
+
+
+class EpsilonGreedy(_ArmStatistics):
+    """Sample-average estimates, a uniformly random arm with probability epsilon."""
+
+    algorithm = 'epsilon_greedy'
+
+    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+        epsilon = self.config.epsilon if explore else 0.0
+        return epsilon_greedy(self.means(self.config.initial_value), epsilon, self.rng)
+
+
+class Ucb1(_ArmStatistics):
+    """UCB1 (Auer, Cesa-Bianchi and Fischer 2002): every arm once, then mean + c sqrt(2 ln t / n)."""
+
+    algorithm = 'ucb1'
+
+    def _scores(self) -> np.ndarray:
+        total = self.counts.sum(axis=1, keepdims=True)
+        bonus = self.config.exploration * np.sqrt(2.0 * np.log(np.maximum(total, 1.0)) / np.maximum(self.counts, 1.0))
+        return np.where(self.counts > 0, self.means() + bonus, np.inf)
+
+
+class ThompsonSampling(_ArmStatistics):
+    """Pull the arm whose mean, drawn from its posterior, is highest.
+
+    The Beta-Bernoulli posterior is Beta(1 + successes, 1 + failures) (the sums
+    are the successes when rewards are 0 or 1); the Gaussian one is the
+    conjugate normal posterior of the arm mean under a normal prior and a
+    known noise level, the right model for the Gaussian testbed.
+    """
+
+    algorithm = 'thompson'
+
+    def __init__(self, num_envs: int, num_arms: int, config: ThompsonConfig, posterior: str) -> None:
+        super().__init__(num_envs, num_arms, config, config.seed)
+        self.posterior = posterior
+
+    def _scores(self) -> np.ndarray:
+        if self.posterior == 'beta':
+            return self.rng.beta(1.0 + self.sums, 1.0 + self.counts - self.sums)
+        config = self.config
+        precision = 1.0 / config.prior_std**2 + self.counts / config.noise_std**2
+        mean = (config.prior_mean / config.prior_std**2 + self.sums / config.noise_std**2) / precision
+        return mean + self.rng.standard_normal(mean.shape) / np.sqrt(precision)
+
+    def metadata(self) -> dict:
+        return {**super().metadata(), 'posterior': self.posterior}
+
+
+class LinUcb:
+    """Disjoint LinUCB (Li, Chu, Langford and Schapire 2010): a ridge regression per env and arm.
+
+    Features are the observation with a constant 1 appended, so the expected
+    reward may have an intercept (on a k-armed bandit, whose observation is
+    0, LinUCB reduces to a ridge-mean UCB). Each arm keeps A^-1 and b, with
+    A = ridge * I + sum x x^T and b = sum r x, and its estimate theta = A^-1 b;
+    A^-1 is updated by Sherman-Morrison, so a pull costs O(F^2) per env, not a
+    solve.
+    """
+
+    algorithm = 'linucb'
+
+    def __init__(self, num_envs: int, num_arms: int, observation_size: int, config: LinUcbConfig) -> None:
+        self.config = config
+        features = observation_size + 1
+        self.a_inverse = np.broadcast_to(np.eye(features) / config.ridge,
+                                         (num_envs, num_arms, features, features)).copy()
+        self.b = np.zeros((num_envs, num_arms, features))
+        self.counts = np.zeros((num_envs, num_arms))
+        self.rng = np.random.default_rng(config.seed)
+        self.steps = 0
+
+    @staticmethod
+    def features(observation: np.ndarray) -> np.ndarray:
+        return np.hstack([observation, np.ones((len(observation), 1))])
+
+    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+        """One arm per env: the highest upper confidence bound, or the highest estimate when not exploring."""
+        x = self.features(observation)
+        theta = np.einsum('nkfg,nkg->nkf', self.a_inverse, self.b)
+        scores = np.einsum('nkf,nf->nk', theta, x)
+        if explore:
+            width = np.einsum('nf,nkfg,ng->nk', x, self.a_inverse, x)
+            scores = scores + self.config.alpha * np.sqrt(np.maximum(width, 0.0))
+        return _greedy(scores, self.rng)
+
+    def update(self, batch: Transitions) -> dict[str, float]:
+        self.steps += len(batch)
+        if not len(batch):
+            return {}
+        env, arm = batch.env_index, batch.action[:, 0].astype(np.int64)
+        x = self.features(batch.observation)
+        remaining = np.arange(len(batch))
+        while len(remaining):  # one pass per repeat of an (env, arm) pair in the batch, usually one
+            _, first = np.unique(env[remaining] * self.counts.shape[1] + arm[remaining], return_index=True)
+            self._apply(env[remaining[first]], arm[remaining[first]], x[remaining[first]],
+                        batch.reward[remaining[first]])
+            remaining = np.delete(remaining, first)
+        return {'charts/mean_reward': float(batch.reward.mean())}
+
+    def _apply(self, env: np.ndarray, arm: np.ndarray, x: np.ndarray, reward: np.ndarray) -> None:
+        """Sherman-Morrison: (A + x x^T)^-1 = A^-1 - (A^-1 x)(A^-1 x)^T / (1 + x^T A^-1 x)."""
+        inverse = self.a_inverse[env, arm]
+        projected = np.einsum('nfg,ng->nf', inverse, x)
+        denominator = 1.0 + np.einsum('nf,nf->n', x, projected)
+        self.a_inverse[env, arm] = inverse - np.einsum('nf,ng->nfg', projected, projected) / denominator[:, None, None]
+        self.b[env, arm] += reward[:, None] * x
+        self.counts[env, arm] += 1.0
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {'a_inverse': self.a_inverse, 'b': self.b, 'counts': self.counts}
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        self.a_inverse = arrays['a_inverse'].astype(np.float64)
+        self.b = arrays['b'].astype(np.float64)
+        self.counts = arrays['counts'].astype(np.float64)
+
+    def metadata(self) -> dict:
+        return {'algorithm': self.algorithm, 'steps': self.steps, 'config': dataclasses.asdict(self.config)}
+
+
+def _arms(info: EnvInfo, algorithm: str) -> tuple[int, int]:
+    if info.num_actions is None:
+        raise ConfigError(f'algorithm {algorithm!r} needs discrete actions (arms), env {info.env!r} has none')
+    return info.num_envs, info.num_actions
+
+
+def build_epsilon_greedy(info: EnvInfo, config: EpsilonGreedyConfig) -> EpsilonGreedy:
+    return EpsilonGreedy(*_arms(info, 'epsilon_greedy'), config, config.seed)
+
+
+def build_ucb1(info: EnvInfo, config: UcbConfig) -> Ucb1:
+    return Ucb1(*_arms(info, 'ucb1'), config, config.seed)
+
+
+def build_thompson(info: EnvInfo, config: ThompsonConfig) -> ThompsonSampling:
+    posterior = config.posterior
+    if posterior == 'auto':
+        posterior = 'beta' if info.env == 'bernoulli_bandit' else 'gaussian'
+    return ThompsonSampling(*_arms(info, 'thompson'), config, posterior)
+
+
+def build_linucb(info: EnvInfo, config: LinUcbConfig) -> LinUcb:
+    return LinUcb(*_arms(info, 'linucb'), info.observation_size, config)
+
+
+@dataclass(frozen=True)
+class BanditRun:
+    """Per-step arrays (steps, N) of one in-process run."""
+
+    reward: np.ndarray
+    regret: np.ndarray
+    """expected regret of each pull as the env reports it (NaN where the env restarted)"""
+
+
+def play(env, agent, steps: int, seed: int) -> BanditRun:
+    """Run ``agent`` on a batched env (a ``BatchEnv`` with ``last_regret``) for ``steps`` batch steps.
+
+    The agent sees the same transitions the learner node would build from the
+    step topic; rows where the env restarted instead of pulling are left out.
+    """
+    count = env.num_envs
+    rewards, regrets = np.zeros((steps, count)), np.zeros((steps, count))
+    observation = env.reset(seed=seed)
+    episode = np.zeros(count, dtype=np.int64)
+    env_index = np.arange(count)
+    for step in range(steps):
+        actions = agent.act(observation)
+        result = env.step(actions)
+        pulled = ~result.started
+        moves = Transitions(observation, actions.reshape(count, 1).astype(np.float64), result.reward,
+                            result.observation, result.terminated, result.truncated, env_index, episode.copy())
+        agent.update(moves.select(pulled))
+        episode += result.started
+        rewards[step], regrets[step] = result.reward, env.last_regret()
+        observation = result.observation
+    return BanditRun(rewards, regrets)
