@@ -18,6 +18,7 @@ import numpy as np
 from msg_bridge.codec import EnvInfo
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
+from rl_agent.algorithms import bandits
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
 
 __all__ = ['Agent', 'AlgorithmEntry', 'ALGORITHMS', 'algorithm_entry']
@@ -54,6 +55,11 @@ ALGORITHMS: dict[str, AlgorithmEntry] = {
     'q_learning': AlgorithmEntry(
         QLearningConfig, lambda info, config: QLearning(*_tabular(info, 'q_learning'), config)
     ),
+    # Bandit strategies, with statistics per env (rl_agent/algorithms/bandits.py).
+    'epsilon_greedy': AlgorithmEntry(bandits.EpsilonGreedyConfig, bandits.build_epsilon_greedy),
+    'ucb1': AlgorithmEntry(bandits.UcbConfig, bandits.build_ucb1),
+    'thompson': AlgorithmEntry(bandits.ThompsonConfig, bandits.build_thompson),
+    'linucb': AlgorithmEntry(bandits.LinUcbConfig, bandits.build_linucb),
 }
 
 
