@@ -49,6 +49,10 @@ __all__ = [
     'replay_batch_columns_label',
     'encode_replay_batch',
     'decode_replay_batch',
+    'GROUND_TRUTH_COLUMNS',
+    'GroundTruthBatch',
+    'encode_ground_truth',
+    'decode_ground_truth',
 ]
 
 STEP_COLUMNS = ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated')
@@ -443,3 +447,48 @@ def decode_replay_batch(msg: Float64MultiArray) -> ReplayBatch:
         episode=_ids(rows, 5, 'episode', what),
     )
     return ReplayBatch(int(client[0]), int(request[0]), transitions, slot, weight)
+
+
+GROUND_TRUTH_COLUMNS = ('env_index', 'episode', 'step', 'regret')
+"""Columns of a ground-truth row: what the env knows about the move into step row (env_index, episode, step)."""
+
+
+@dataclass(frozen=True)
+class GroundTruthBatch:
+    """What only the env knows about the last moves: the expected regret of each pull.
+
+    Row i belongs to the step row ``(env_index[i], episode[i], step[i])``, the
+    one that carries the action and reward of that pull. Envs that know no
+    such truth (every env but the bandits) publish none.
+    """
+
+    env_index: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    regret: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.env_index)
+
+
+def encode_ground_truth(batch: GroundTruthBatch) -> Float64MultiArray:
+    """Build the ground-truth message of some rows of a step batch."""
+    columns = [batch.env_index, batch.episode, batch.step, batch.regret]
+    rows = np.column_stack(columns).astype(np.float64).reshape(len(batch.env_index), len(GROUND_TRUTH_COLUMNS))
+    return _message(rows, ','.join(GROUND_TRUTH_COLUMNS))
+
+
+def decode_ground_truth(msg: Float64MultiArray, *, num_envs: int | None = None) -> GroundTruthBatch:
+    """Parse and validate a ground-truth message.
+
+    :param num_envs: when given, env_index must be below it.
+    :raises InvalidMessage: naming the field and value that break the layout.
+    """
+    what = 'ground truth message'
+    rows, _ = _rows(msg, GROUND_TRUTH_COLUMNS, (), what)
+    regret = rows[:, 3]
+    _check_finite(regret, 'regret', what)
+    return GroundTruthBatch(
+        _ids(rows, 0, 'env_index', what, num_envs), _ids(rows, 1, 'episode', what), _ids(rows, 2, 'step', what),
+        regret.copy(),
+    )

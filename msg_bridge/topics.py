@@ -6,6 +6,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 __all__ = [
     'STEP_TOPIC', 'ACTION_TOPIC', 'ENV_INFO_TOPIC', 'REPLAY_REQUEST_TOPIC', 'REPLAY_BATCH_TOPIC',
+    'GROUND_TRUTH_TOPIC',
     'stream_qos', 'latched_qos',
 ]
 
@@ -14,6 +15,7 @@ ACTION_TOPIC = '/rl/action'
 ENV_INFO_TOPIC = '/rl/env_info'
 REPLAY_REQUEST_TOPIC = '/rl/replay/request'
 REPLAY_BATCH_TOPIC = '/rl/replay/batch'
+GROUND_TRUTH_TOPIC = '/rl/ground_truth'
 
 
 def stream_qos(depth: int = 100) -> QoSProfile:
