@@ -19,6 +19,7 @@ from msg_bridge.codec import EnvInfo
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms import bandits
+from rl_agent.algorithms.model_based import ModelBased, ModelBasedConfig
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
 
 __all__ = ['Agent', 'AlgorithmEntry', 'ALGORITHMS', 'algorithm_entry']
@@ -54,6 +55,10 @@ def _tabular(info: EnvInfo, algorithm: str) -> tuple[int, int]:
 ALGORITHMS: dict[str, AlgorithmEntry] = {
     'q_learning': AlgorithmEntry(
         QLearningConfig, lambda info, config: QLearning(*_tabular(info, 'q_learning'), config)
+    ),
+    # Counts-based model with the Laplace correction, planned by value iteration or expectimax.
+    'model_based': AlgorithmEntry(
+        ModelBasedConfig, lambda info, config: ModelBased(*_tabular(info, 'model_based'), config)
     ),
     # Bandit strategies, with statistics per env (rl_agent/algorithms/bandits.py).
     'epsilon_greedy': AlgorithmEntry(bandits.EpsilonGreedyConfig, bandits.build_epsilon_greedy),

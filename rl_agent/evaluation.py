@@ -1,0 +1,129 @@
+"""How good is a learned policy: exactly where the model is known, by greedy episodes otherwise.
+
+On a tabular env with its true model (hallway, grid worlds, Gymnasium's toy
+text) the greedy policy's start-state value is solved exactly with
+``planning.evaluate_policy`` and set beside the optimal value, so a report
+says "95% of optimal" without sampling noise. Other envs run N greedy
+episodes in-process through the same path the nodes use (``EnvSession``,
+step rows, ``TransitionBuilder``), minus DDS, and report their mean return.
+
+``python -m rl_agent.evaluation POLICY`` prints the report of a saved policy
+as JSON; the env and the algorithm come from the policy file's metadata.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from msg_bridge.codec import ActionBatch, EnvInfo, step_array
+from msg_bridge.transitions import TransitionBuilder
+from rl_agent.algorithms import Agent, algorithm_entry
+from rl_agent.algorithms.planning import evaluate_policy, start_value, value_iteration
+from rl_agent.episode_stats import EpisodeStats
+from rl_agent.policy_file import load_arrays, restore
+from rl_env_sim.envs import BatchEnv, make_env
+from rl_env_sim.session import EnvSession
+
+__all__ = ['EvaluationReport', 'greedy_policy', 'exact_value', 'run_loop', 'evaluate', 'main']
+
+
+@dataclass(frozen=True)
+class EvaluationReport:
+    env: str
+    method: str
+    """``exact`` (start value of the greedy policy on the true model) or ``episodes``"""
+    value: float
+    """exact discounted start value, or mean undiscounted return of the greedy episodes"""
+    optimal: float | None = None
+    """optimal start value (exact method only)"""
+    gamma: float | None = None
+    episodes: int = 0
+
+    @property
+    def ratio(self) -> float | None:
+        return self.value / self.optimal if self.optimal else None
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), 'ratio': self.ratio}
+
+
+def greedy_policy(agent: Agent, num_states: int) -> np.ndarray:
+    """The agent's greedy action in every state of a tabular env."""
+    states = np.arange(num_states, dtype=np.float64)[:, None]
+    return np.asarray(agent.act(states, explore=False), dtype=np.int64).reshape(-1)
+
+
+def exact_value(agent: Agent, env: BatchEnv, gamma: float) -> tuple[float, float]:
+    """(start value of the agent's greedy policy, optimal start value) on the env's true model."""
+    model = env.model
+    transition, reward = model.transition_matrix(), model.expected_reward()
+    policy = greedy_policy(agent, model.num_states)
+    learned = start_value(evaluate_policy(transition, reward, policy, gamma), model.initial)
+    optimal = start_value(value_iteration(transition, reward, gamma).values, model.initial)
+    return learned, optimal
+
+
+def run_loop(agent: Agent, env: BatchEnv, *, steps: int | None = None, episodes: int | None = None,
+             learn: bool = True, seed: int = 0) -> EpisodeStats:
+    """Run the closed loop in-process, as the env_sim and learner nodes do, until a budget is spent.
+
+    :param steps: stop after this many env steps (summed over envs).
+    :param episodes: stop once this many episodes have finished; their returns
+        are the last ``episodes`` entries of the result's ``recent``.
+    :param learn: update the agent and explore (train mode), else act greedily (eval mode).
+    """
+    session = EnvSession(env, seed)
+    builder = TransitionBuilder(env.action_size)
+    stats = EpisodeStats(window=episodes or 100)
+    batch = session.reset()
+    while (steps is None or stats.steps < steps) and (episodes is None or stats.episodes < episodes):
+        transitions, _ = builder.add(step_array(batch))
+        if learn:
+            agent.update(transitions)
+        stats.add(transitions)
+        actions = np.asarray(agent.act(batch.observation, explore=learn)).reshape(len(batch), -1)
+        batch = session.offer(ActionBatch(batch.env_index, batch.episode, batch.step, actions))
+    return stats
+
+
+def evaluate(agent: Agent, env: BatchEnv, gamma: float, episodes: int = 100, seed: int = 0) -> EvaluationReport:
+    """Exact evaluation where the env has a known model, else ``episodes`` greedy episodes."""
+    if env.model is not None:
+        learned, optimal = exact_value(agent, env, gamma)
+        return EvaluationReport(env.name, 'exact', learned, optimal, gamma)
+    stats = run_loop(agent, env, episodes=episodes, learn=False, seed=seed)
+    returns = list(stats.recent)[-episodes:]
+    return EvaluationReport(env.name, 'episodes', float(np.mean(returns)), episodes=len(returns))
+
+
+def _load(path: str) -> tuple[Agent, BatchEnv, dict]:
+    """Rebuild the env and the agent a policy file was trained with, and load its arrays."""
+    _, metadata = load_arrays(path)
+    info = EnvInfo(**metadata['env'])
+    entry = algorithm_entry(metadata['algorithm'])
+    agent = entry.build(info, entry.config(**metadata.get('config', {})))
+    restore(agent, path, metadata['algorithm'])
+    env = make_env(info.env, info.num_envs, info.max_episode_steps, info.options)
+    return agent, env, metadata
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description='Evaluation report of a saved ros2_rl policy, as JSON.')
+    parser.add_argument('policy', help='policy file (NAME, NAME.npz or NAME.json)')
+    parser.add_argument('--episodes', type=int, default=100, help='greedy episodes where no model is known')
+    parser.add_argument('--gamma', type=float, help='discount of the exact value (default: the policy\'s own)')
+    parser.add_argument('--seed', type=int, default=0, help='seed of the evaluation episodes')
+    options = parser.parse_args(argv)
+    agent, env, metadata = _load(options.policy)
+    gamma = options.gamma if options.gamma is not None else metadata.get('config', {}).get('gamma', 0.99)
+    report = evaluate(agent, env, gamma, options.episodes, options.seed)
+    print(json.dumps({**report.as_dict(), 'algorithm': metadata['algorithm'], 'steps': metadata.get('steps')}))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
