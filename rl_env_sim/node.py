@@ -6,7 +6,9 @@ A learner that joins late, or an answer lost on the way, is covered by
 publishing the current step again when a new subscriber appears and after
 ``resend_period`` seconds without progress; the repeat is byte-identical, so
 learners and bag readers drop it. ``~/reset`` (std_srvs/Trigger) starts new
-episodes in all envs.
+episodes in all envs. An env that knows what each pull cost (the bandits'
+``last_regret()``) also gets ``/rl/ground_truth``, one row per pull, sent just
+before the step message those pulls led to.
 """
 
 from __future__ import annotations
@@ -15,17 +17,18 @@ import json
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import yaml
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from msg_bridge.codec import EnvInfo, decode_action, encode_env_info, encode_step
+from msg_bridge.codec import EnvInfo, GroundTruthBatch, decode_action, encode_env_info, encode_ground_truth, encode_step
 from msg_bridge.config import option, validate
 from msg_bridge.errors import ConfigError, InvalidMessage
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
-from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
+from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, GROUND_TRUTH_TOPIC, STEP_TOPIC, latched_qos, stream_qos
 from rl_env_sim.envs import make_env
 from rl_env_sim.session import EnvSession
 
@@ -73,6 +76,11 @@ class EnvSimNode(Node):
         self.invalid_actions = 0
         self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos(config.qos_depth))
         self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
+        self.ground_truth_publisher = None
+        if hasattr(env, 'last_regret'):  # the env knows what each pull cost (the bandits)
+            self.ground_truth_publisher = self.create_publisher(
+                Float64MultiArray, GROUND_TRUTH_TOPIC, stream_qos(config.qos_depth)
+            )
         self.create_subscription(Float64MultiArray, ACTION_TOPIC, self.on_action, stream_qos(config.qos_depth))
         self.create_service(Trigger, '~/reset', self.on_reset)
         self.info_publisher.publish(encode_env_info(self.info))
@@ -96,7 +104,18 @@ class EnvSimNode(Node):
             return
         batch = self.session.offer(actions)
         if batch is not None:
+            self.publish_ground_truth(batch)
             self.publish(batch)
+
+    def publish_ground_truth(self, batch) -> None:
+        """The expected regret of the pulls that led to ``batch``, sent just before it."""
+        if self.ground_truth_publisher is None:
+            return
+        regret = self.session.env.last_regret()
+        pulled = np.isfinite(regret)  # NaN: the env restarted instead of pulling
+        self.ground_truth_publisher.publish(encode_ground_truth(GroundTruthBatch(
+            batch.env_index[pulled], batch.episode[pulled], batch.step[pulled], regret[pulled],
+        )))
 
     def watch(self) -> None:
         """Send the current step again to a newly joined subscriber or after a silence."""
