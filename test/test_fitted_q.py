@@ -12,9 +12,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from msg_bridge.errors import BagError, ConfigError
+from msg_bridge.errors import BagError, ConfigError, PolicyFileError
 from msg_bridge.transitions import Transitions, pair_rows
 from rl_agent.algorithms.fitted_q import (
+    FittedQAgent,
     FittedQConfig,
     check_transitions,
     collect_rows,
@@ -179,3 +180,22 @@ def test_fitted_q_tabular_needs_state_count():
     data, _ = random_data('CartPole-v1', 2, 20)
     with pytest.raises(ConfigError, match='regressor tabular needs a discrete state index'):
         fitted_q_iteration(data, FittedQConfig(), 2, None)
+
+
+def test_fitted_q_online_agent_improves_by_refitting():
+    # The notes' online loop, in-process: act epsilon-greedily, refit on all data every 2000 steps.
+    from rl_agent.evaluation import evaluate, run_loop
+
+    env = make_env('FrozenLake-v1', 16)
+    agent = FittedQAgent(env.num_actions, env.num_states,
+                         FittedQConfig(gamma=0.99, iterations=1000, refit_every=2000, epsilon=0.3))
+    run_loop(agent, env, steps=8000, seed=4)
+    assert agent.fits >= 3
+    report = evaluate(agent, env, 0.99)
+    assert report.ratio >= 0.9
+
+
+def test_fitted_q_agent_refuses_a_table_of_another_env():
+    agent = FittedQAgent(4, 16, FittedQConfig())
+    with pytest.raises(PolicyFileError, match=r'table of shape \[48, 4\], this env needs \[16, 4\]'):
+        agent.load_state({'regressor': np.array('tabular'), 'q_values': np.zeros((48, 4))})

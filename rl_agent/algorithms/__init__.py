@@ -19,6 +19,7 @@ from msg_bridge.codec import EnvInfo
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms import bandits
+from rl_agent.algorithms.fitted_q import FittedQAgent, FittedQConfig
 from rl_agent.algorithms.model_based import ModelBased, ModelBasedConfig
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
 
@@ -52,6 +53,12 @@ def _tabular(info: EnvInfo, algorithm: str) -> tuple[int, int]:
     return info.num_states, info.num_actions
 
 
+def _fitted_q(info: EnvInfo, config: FittedQConfig) -> FittedQAgent:
+    if info.num_actions is None:
+        raise ConfigError(f'algorithm \'fitted_q\' needs discrete actions, env {info.env!r} has none')
+    return FittedQAgent(info.num_actions, info.num_states, config)
+
+
 ALGORITHMS: dict[str, AlgorithmEntry] = {
     'q_learning': AlgorithmEntry(
         QLearningConfig, lambda info, config: QLearning(*_tabular(info, 'q_learning'), config)
@@ -65,6 +72,8 @@ ALGORITHMS: dict[str, AlgorithmEntry] = {
     'ucb1': AlgorithmEntry(bandits.UcbConfig, bandits.build_ucb1),
     'thompson': AlgorithmEntry(bandits.ThompsonConfig, bandits.build_thompson),
     'linucb': AlgorithmEntry(bandits.LinUcbConfig, bandits.build_linucb),
+    # Fitted Q iteration: serves a policy `fitted_q train` saved, or refits online on all data.
+    'fitted_q': AlgorithmEntry(FittedQConfig, _fitted_q),
 }
 
 

@@ -41,12 +41,13 @@ from msg_bridge.config import option, validate
 from msg_bridge.errors import BagError, ConfigError, PolicyFileError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.planning import greedy
+from rl_agent.algorithms.q_learning import epsilon_greedy
 
 __all__ = [
     'REGRESSORS', 'FittedQConfig', 'QFunction', 'Regressor', 'IterationRecord', 'FitResult',
     'check_transitions', 'merge_datasets', 'split_by_episode', 'episode_starts', 'episode_returns',
     'make_regressor', 'q_function', 'fitted_q_iteration', 'fitted_q_evaluation', 'collect_rows',
-    'monte_carlo_returns',
+    'monte_carlo_returns', 'FittedQAgent',
 ]
 
 REGRESSORS = ('tabular', 'linear', 'extra_trees', 'neural')
@@ -68,7 +69,10 @@ class FittedQConfig:
     ridge: float = option(1e-6, 'linear: ridge penalty (relative to the sample count)', low=0.0)
     hidden: int = option(32, 'neural: units in each of the two hidden layers', low=1, high=4096)
     epochs: int = option(20, 'neural: training epochs per iteration (warm-started)', low=1)
-    epsilon: float = option(0.0, 'exploration rate when the fitted policy acts with explore', low=0.0, high=1.0)
+    epsilon: float = option(0.1, 'online: exploration rate of the epsilon-greedy behaviour policy',
+                            low=0.0, high=1.0)
+    refit_every: int = option(1000, 'online (learner train mode): refit on all data gathered so far every '
+                                    'this many env steps', low=1)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -649,3 +653,77 @@ def monte_carlo_returns(env, policy: Callable[[np.ndarray], np.ndarray], episode
             break
     return {'mc/mean_return': float(np.mean(returns)), 'mc/discounted_return': float(np.mean(discounted_returns)),
             'mc/episodes': float(len(returns))}
+
+
+# The learner's face: serve a saved fitted policy, or fit online
+
+
+class FittedQAgent:
+    """Fitted Q behind the ``Agent`` protocol of the learner node.
+
+    In eval mode it serves a policy ``fitted_q train`` saved (``load_state``).
+    In train mode it is the notes' online fitted Q: it acts epsilon-greedily
+    with the current fit, keeps every transition, and every ``refit_every``
+    env steps refits from scratch on all of them (with no fit yet it acts
+    uniformly at random).
+    """
+
+    def __init__(self, num_actions: int, num_states: int | None, config: FittedQConfig) -> None:
+        self.num_actions, self.num_states, self.config = num_actions, num_states, config
+        self.q: QFunction | None = None
+        self.rng = np.random.default_rng(config.seed)
+        self.data: list[Transitions] = []
+        self.steps = 0
+        self.fitted_at = 0
+        self.fits = 0
+
+    @property
+    def epsilon(self) -> float:
+        return self.config.epsilon if self.q is not None else 1.0
+
+    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+        if self.q is None:
+            values = np.zeros((len(observation), self.num_actions))
+        else:
+            values = self.q.values(observation)
+        if not explore:
+            return greedy(values)
+        return epsilon_greedy(values, self.epsilon, self.rng)
+
+    def update(self, batch: Transitions) -> dict[str, float]:
+        self.steps += len(batch)
+        if len(batch):
+            self.data.append(batch)
+        if self.steps - self.fitted_at < self.config.refit_every or not self.data:
+            return {}
+        everything = Transitions.concatenate(self.data)
+        self.data = [everything]
+        result = fitted_q_iteration(everything, self.config, self.num_actions, self.num_states)
+        self.q, self.fitted_at = result.q, self.steps
+        self.fits += 1
+        last = result.history[-1]
+        return {'losses/train_loss': last.train_loss, 'losses/holdout_loss': last.holdout_loss,
+                'charts/fits': float(self.fits), 'charts/iterations': float(len(result.history))}
+
+    def state(self) -> dict[str, np.ndarray]:
+        if self.q is None:
+            return {}
+        return {**self.q.state(), 'regressor': np.array(self.q.kind)}
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """Serve a saved fit.
+
+        :raises PolicyFileError: when it names no regressor, or fits another env.
+        """
+        if 'regressor' not in arrays:
+            raise PolicyFileError('fitted_q policy: array \'regressor\' is missing')
+        q = q_function(str(arrays['regressor']), arrays)
+        table = getattr(q, 'q_values', None)
+        if table is not None and table.shape != (self.num_states, self.num_actions):
+            raise PolicyFileError(f'fitted_q policy: table of shape {list(table.shape)}, this env needs '
+                                  f'{[self.num_states, self.num_actions]}')
+        self.q = q
+
+    def metadata(self) -> dict:
+        return {'algorithm': 'fitted_q', 'steps': self.steps, 'config': dataclasses.asdict(self.config),
+                'regressor': self.q.kind if self.q is not None else self.config.regressor}
