@@ -234,30 +234,66 @@ def encode_step(batch: StepBatch) -> Float64MultiArray:
     return _message(rows, step_columns_label(action_size, obs_size))
 
 
+def _valid_actions(action: np.ndarray, num_actions: int | None) -> bool:
+    if num_actions is None:
+        return bool(np.isfinite(action).all())
+    return bool(((action >= 0) & (action < num_actions) & (action == np.floor(action))).all())
+
+
+def _valid_step_rows(rows: np.ndarray, action_size: int, num_envs: int | None, num_actions: int | None) -> bool:
+    """One vectorized pass that accepts well-formed rows; the slow checks only explain a rejection."""
+    ids = rows[:, :3]
+    flags = rows[:, 4:6]
+    start = len(STEP_COLUMNS)
+    first = rows[:, 2] == 0
+    action = rows[:, start:start + action_size]
+    return bool(
+        (ids >= 0).all() and (ids < MAX_EXACT_ID).all() and (ids == np.floor(ids)).all()
+        and (num_envs is None or (rows[:, 0] < num_envs).all())
+        and ((flags == 0.0) | (flags == 1.0)).all()
+        and np.isfinite(rows[:, 3]).all() and np.isfinite(rows[:, start + action_size:]).all()
+        and (not first.any() or (np.isnan(action[first]).all() and not rows[first, 3:6].any()))
+        and (first.all() or _valid_actions(action[~first], num_actions))
+    )
+
+
+def _explain_step_rows(
+    rows: np.ndarray, action_size: int, num_envs: int | None, num_actions: int | None, what: str
+) -> None:
+    """Raise InvalidMessage naming the first field of the rows that breaks the layout."""
+    _ids(rows, 0, 'env_index', what, num_envs)
+    _ids(rows, 1, 'episode', what)
+    step = _ids(rows, 2, 'step', what)
+    _check_finite(rows[:, 3], 'reward', what)
+    _flags(rows, 4, 'terminated', what)
+    _flags(rows, 5, 'truncated', what)
+    start = len(STEP_COLUMNS)
+    action = rows[:, start:start + action_size]
+    first = step == 0
+    if (~np.isnan(action[first])).any():
+        raise InvalidMessage(f'{what}: action on step 0 must be NaN (no action led to a reset)')
+    if rows[first, 3:6].any():
+        raise InvalidMessage(f'{what}: step 0 must have reward 0 and neither terminated nor truncated')
+    _check_finite(action[~first], 'action', what)
+    _check_actions(action[~first], num_actions, 'action', what)
+    _check_finite(rows[:, start + action_size:], 'obs', what)
+
+
 def step_from_array(
     rows: np.ndarray, action_size: int, *, num_envs: int | None = None, num_actions: int | None = None,
     what: str = 'step message',
 ) -> StepBatch:
     """Validate rows laid out as ``step_array`` gives them and split them into a batch."""
-    env_index = _ids(rows, 0, 'env_index', what, num_envs)
-    episode = _ids(rows, 1, 'episode', what)
-    step = _ids(rows, 2, 'step', what)
-    reward = rows[:, 3]
-    _check_finite(reward, 'reward', what)
-    terminated = _flags(rows, 4, 'terminated', what)
-    truncated = _flags(rows, 5, 'truncated', what)
+    if not _valid_step_rows(rows, action_size, num_envs, num_actions):
+        _explain_step_rows(rows, action_size, num_envs, num_actions, what)
+        raise InvalidMessage(f'{what}: rows do not follow the step layout')
     start = len(STEP_COLUMNS)
-    action = rows[:, start:start + action_size]
-    observation = rows[:, start + action_size:]
-    first = step == 0
-    if (~np.isnan(action[first])).any():
-        raise InvalidMessage(f'{what}: action on step 0 must be NaN (no action led to a reset)')
-    if (terminated[first] | truncated[first]).any() or (reward[first] != 0).any():
-        raise InvalidMessage(f'{what}: step 0 must have reward 0 and neither terminated nor truncated')
-    _check_finite(action[~first], 'action', what)
-    _check_actions(action[~first], num_actions, 'action', what)
-    _check_finite(observation, 'obs', what)
-    return StepBatch(env_index, episode, step, reward, terminated, truncated, action, observation, rows)
+    ids = rows[:, :3].astype(np.int64)
+    flags = rows[:, 4:6] == 1.0
+    return StepBatch(
+        ids[:, 0], ids[:, 1], ids[:, 2], rows[:, 3], flags[:, 0], flags[:, 1],
+        rows[:, start:start + action_size], rows[:, start + action_size:], rows,
+    )
 
 
 def decode_step(
@@ -291,13 +327,21 @@ def decode_action(
     """
     what = 'action message'
     rows, _ = _rows(msg, ACTION_COLUMNS, ('action',), what)
-    env_index = _ids(rows, 0, 'env_index', what, num_envs)
-    episode = _ids(rows, 1, 'episode', what)
-    step = _ids(rows, 2, 'step', what)
+    ids = rows[:, :3]
     action = rows[:, len(ACTION_COLUMNS):]
-    _check_finite(action, 'action', what)
-    _check_actions(action, num_actions, 'action', what)
-    return ActionBatch(env_index, episode, step, action)
+    valid = bool(
+        (ids >= 0).all() and (ids < MAX_EXACT_ID).all() and (ids == np.floor(ids)).all()
+        and (num_envs is None or (rows[:, 0] < num_envs).all()) and _valid_actions(action, num_actions)
+    )
+    if not valid:
+        _ids(rows, 0, 'env_index', what, num_envs)
+        _ids(rows, 1, 'episode', what)
+        _ids(rows, 2, 'step', what)
+        _check_finite(action, 'action', what)
+        _check_actions(action, num_actions, 'action', what)
+        raise InvalidMessage(f'{what}: rows do not follow the action layout')
+    ids = ids.astype(np.int64)
+    return ActionBatch(ids[:, 0], ids[:, 1], ids[:, 2], action)
 
 
 @dataclass(frozen=True)

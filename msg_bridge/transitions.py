@@ -70,7 +70,11 @@ def pair_rows(rows: np.ndarray, action_size: int) -> Transitions:
     linked = (
         (before[:, 0] == after[:, 0]) & (before[:, 1] == after[:, 1]) & (after[:, 2] == before[:, 2] + 1)
     )
-    before, after = before[linked], after[linked]
+    return _linked(before[linked], after[linked], action_size)
+
+
+def _linked(before: np.ndarray, after: np.ndarray, action_size: int) -> Transitions:
+    """Transitions from pairs of step rows, ``after[i]`` the step that follows ``before[i]``."""
     obs_start = ACTION + action_size
     return Transitions(
         observation=before[:, obs_start:],
@@ -117,14 +121,27 @@ class TransitionBuilder:
         env = rows[:, 0].astype(np.int64)
         self._grow(int(env.max()) + 1, rows.shape[1])
         previous = self.last[env]
-        newer = (rows[:, 1] > previous[:, 1]) | (
-            (rows[:, 1] == previous[:, 1]) & (rows[:, 2] > previous[:, 2])
-        )
-        new = newer | ~self.seen[env]
-        self.repeated += int((~new).sum())
+        seen = self.seen[env]
+        newer = (rows[:, 1] > previous[:, 1]) | ((rows[:, 1] == previous[:, 1]) & (rows[:, 2] > previous[:, 2]))
+        new = newer | ~seen
+        self.repeated += int(len(new) - np.count_nonzero(new))
+        if np.bincount(env, minlength=1).max() == 1:
+            transitions = self._pair_with_last(rows, previous, seen & new)
+            self.last[env[new]] = rows[new]
+            self.seen[env] = True
+            return transitions, new
+        return self._pair_sorted(rows, env, new), new
+
+    def _pair_with_last(self, rows: np.ndarray, previous: np.ndarray, candidates: np.ndarray) -> Transitions:
+        """The usual online case, one row per env: link each row to its env's last row directly."""
+        linked = candidates & (rows[:, 1] == previous[:, 1]) & (rows[:, 2] == previous[:, 2] + 1)
+        return _linked(previous[linked], rows[linked], self.action_size)
+
+    def _pair_sorted(self, rows: np.ndarray, env: np.ndarray, new: np.ndarray) -> Transitions:
+        """Several rows of one env in a batch (a replayed bag): sort and pair them."""
         fresh = rows[new]
         if not len(fresh):
-            return pair_rows(fresh, self.action_size), new
+            return pair_rows(fresh, self.action_size)
         envs = np.unique(env[new])
         known = envs[self.seen[envs]]
         transitions = pair_rows(np.vstack([self.last[known], fresh]), self.action_size)
@@ -132,4 +149,4 @@ class TransitionBuilder:
         newest = np.append(ordered[1:, 0] != ordered[:-1, 0], True)
         self.last[ordered[newest, 0].astype(np.int64)] = ordered[newest]
         self.seen[envs] = True
-        return transitions, new
+        return transitions

@@ -27,7 +27,7 @@ class EpisodeStats:
         if env.max() >= len(self.running):
             self.running = np.concatenate([self.running, np.zeros(env.max() + 1 - len(self.running))])
         ended = transitions.terminated | transitions.truncated
-        if len(np.unique(env)) == len(env):
+        if np.bincount(env).max() == 1:
             self.running[env] += transitions.reward
             self.recent.extend(self.running[env[ended]].tolist())
             self.running[env[ended]] = 0.0

@@ -65,10 +65,12 @@ class EnvSession:
         current = (actions.episode == self.episode[env]) & (actions.step == self.step[env])
         duplicate = current & self.has_action[env]
         fresh = current & ~duplicate
-        # Within one message, a second row for the same env is a duplicate too.
         rows = np.flatnonzero(fresh)
-        _, first = np.unique(env[rows], return_index=True)
-        keep = rows[first]
+        keep = rows
+        if np.bincount(env[rows], minlength=1).max(initial=0) > 1:
+            # Within one message, a second row for the same env is a duplicate too.
+            _, first = np.unique(env[rows], return_index=True)
+            keep = rows[first]
         self.stats.stale_actions += int((~current).sum())
         self.stats.duplicate_actions += int(duplicate.sum()) + len(rows) - len(keep)
         self.pending[env[keep]] = actions.action[keep]
