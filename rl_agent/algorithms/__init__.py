@@ -20,7 +20,9 @@ from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms import bandits
 from rl_agent.algorithms.fitted_q import FittedQAgent, FittedQConfig
+from rl_agent.algorithms.function_approx import QApproxConfig, build_q_approx
 from rl_agent.algorithms.model_based import ModelBased, ModelBasedConfig
+from rl_agent.algorithms.policy_search import PolicySearchConfig, build_policy_search
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
 
 __all__ = ['Agent', 'AlgorithmEntry', 'ALGORITHMS', 'algorithm_entry']
@@ -67,6 +69,8 @@ ALGORITHMS: dict[str, AlgorithmEntry] = {
     'model_based': AlgorithmEntry(
         ModelBasedConfig, lambda info, config: ModelBased(*_tabular(info, 'model_based'), config)
     ),
+    # Softmax over linear features; the estimator parameter picks REINFORCE or finite differences.
+    'policy_search': AlgorithmEntry(PolicySearchConfig, build_policy_search),
     # Bandit strategies, with statistics per env (rl_agent/algorithms/bandits.py).
     'epsilon_greedy': AlgorithmEntry(bandits.EpsilonGreedyConfig, bandits.build_epsilon_greedy),
     'ucb1': AlgorithmEntry(bandits.UcbConfig, bandits.build_ucb1),
@@ -74,6 +78,8 @@ ALGORITHMS: dict[str, AlgorithmEntry] = {
     'linucb': AlgorithmEntry(bandits.LinUcbConfig, bandits.build_linucb),
     # Fitted Q iteration: serves a policy `fitted_q train` saved, or refits online on all data.
     'fitted_q': AlgorithmEntry(FittedQConfig, _fitted_q),
+    # Q over features (one-hot, scaled, polynomial, tiles) by a numpy MLP, with replay and a target net.
+    'q_approx': AlgorithmEntry(QApproxConfig, build_q_approx),
 }
 
 
