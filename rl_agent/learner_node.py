@@ -29,6 +29,7 @@ from msg_bridge.transitions import TransitionBuilder
 from rl_agent.algorithms import ALGORITHMS, algorithm_entry
 from rl_agent.episode_stats import EpisodeStats
 from rl_agent.policy_file import restore, save_arrays
+from rl_agent.replay_node import ReplayClient
 
 __all__ = ['LearnerConfig', 'LearnerNode', 'main']
 
@@ -43,6 +44,9 @@ class LearnerConfig:
     exit_when_done: bool = option(False, 'exit the process once max_steps is reached')
     log_every: int = option(200, 'log one line every this many finished episodes', low=1)
     qos_depth: int = option(100, 'history depth of the step and action topics', low=1, high=100_000)
+    replay: bool = option(False, 'also learn from mini-batches of the replay_buffer node (train mode)')
+    replay_updates: int = option(4, 'K: replayed mini-batches requested per step message', low=0, high=1000)
+    replay_batch_size: int = option(32, 'transitions per replayed mini-batch', low=1, high=65_536)
 
     def __post_init__(self) -> None:
         validate(self)
@@ -70,6 +74,10 @@ class LearnerNode(Node):
         self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
         self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos())
         self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth))
+        self.replay = None
+        if self.config.replay and self.config.mode == 'train':
+            self.replay = ReplayClient(self, self.on_replay_batch, batch_size=self.config.replay_batch_size,
+                                       max_pending=max(1, 4 * self.config.replay_updates), qos_depth=depth)
 
     @property
     def training(self) -> bool:
@@ -92,6 +100,8 @@ class LearnerNode(Node):
     def on_step(self, msg: Float64MultiArray) -> None:
         if self.info is None or (self.done and self.config.mode == 'train'):
             return
+        if self.replay is not None and not self.replay.connected:
+            return  # env_sim sends the step again; learning starts with the replay node in place
         try:
             batch = decode_step(msg, num_envs=self.info.num_envs, num_actions=self.info.num_actions)
         except InvalidMessage as error:
@@ -106,7 +116,17 @@ class LearnerNode(Node):
         self.action_publisher.publish(encode_action(
             ActionBatch(batch.env_index, batch.episode, batch.step, actions)
         ))
+        if self.replay is not None and self.training:
+            self.replay.request(self.config.replay_updates)
         self.account(transitions, new, batch)
+
+    def on_replay_batch(self, transitions) -> None:
+        if not self.training:
+            return
+        steps = getattr(self.agent, 'steps', None)
+        self.agent.update(transitions)
+        if steps is not None:
+            self.agent.steps = steps  # exploration decays with env steps, not with replayed ones
 
     def account(self, transitions, new: np.ndarray, batch) -> None:
         finished = self.stats.add(transitions)
@@ -151,6 +171,9 @@ class LearnerNode(Node):
         if not self.done:
             self.save()
         self.log_progress()
+        if self.replay is not None:
+            self.get_logger().info(f'replay: learned from {self.replay.received} of {self.replay.count} '
+                                   f'requested mini-batches of {self.config.replay_batch_size}')
 
 
 def main(args: list[str] | None = None) -> int:
