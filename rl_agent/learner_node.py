@@ -19,12 +19,12 @@ import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
-from msg_bridge.codec import ActionBatch, EnvInfo, decode_env_info, decode_step, encode_action
+from msg_bridge.codec import ActionBatch, EnvInfo, decode_env_info, decode_ground_truth, decode_step, encode_action
 from msg_bridge.config import option, validate
 from msg_bridge.errors import ConfigError, InvalidMessage
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
-from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
+from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, GROUND_TRUTH_TOPIC, STEP_TOPIC, latched_qos, stream_qos
 from msg_bridge.transitions import TransitionBuilder
 from rl_agent.algorithms import ALGORITHMS, algorithm_entry
 from rl_agent.episode_stats import EpisodeStats
@@ -74,6 +74,9 @@ class LearnerNode(Node):
         self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
         self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos())
         self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth))
+        self.regret_sum = 0.0  # expected regret of the pulls so far, when the env publishes it (bandits)
+        self.regret_pulls = 0
+        self.create_subscription(Float64MultiArray, GROUND_TRUTH_TOPIC, self.on_ground_truth, stream_qos(depth))
         self.replay = None
         if self.config.replay and self.config.mode == 'train':
             self.replay = ReplayClient(self, self.on_replay_batch, batch_size=self.config.replay_batch_size,
@@ -128,6 +131,17 @@ class LearnerNode(Node):
         if steps is not None:
             self.agent.steps = steps  # exploration decays with env steps, not with replayed ones
 
+    def on_ground_truth(self, msg: Float64MultiArray) -> None:
+        if self.info is None:
+            return
+        try:
+            truth = decode_ground_truth(msg, num_envs=self.info.num_envs)
+        except InvalidMessage as error:
+            self.get_logger().warning(f'dropped ground truth message: {error}', throttle_duration_sec=5.0)
+            return
+        self.regret_sum += float(truth.regret.sum())
+        self.regret_pulls += len(truth)
+
     def account(self, transitions, new: np.ndarray, batch) -> None:
         finished = self.stats.add(transitions)
         if finished and self.stats.episodes // self.config.log_every != (
@@ -154,6 +168,12 @@ class LearnerNode(Node):
             f'mean_return={self.stats.recent_mean():.4g} sps={self.stats.steps / elapsed:.0f} '
             f'epsilon={getattr(self.agent, "epsilon", 0.0):.3f} updates={metrics.get("steps", 0)}'
         )
+        if self.regret_pulls:
+            num_envs = self.info.num_envs
+            self.get_logger().info(
+                f'ground truth: pulls={self.regret_pulls} cumulative_regret={self.regret_sum:.6g} '
+                f'pulls_per_env={self.regret_pulls / num_envs:.6g} regret_per_env={self.regret_sum / num_envs:.6g}'
+            )
 
     def save(self) -> None:
         if self.agent is None or not self.config.policy_path or self.config.mode != 'train':
