@@ -1,0 +1,181 @@
+"""Bandits: the envs and their regret, the four strategies on the testbeds, and the closed loop through ROS."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from msg_bridge.codec import EnvInfo, GroundTruthBatch, decode_ground_truth, encode_ground_truth
+from msg_bridge.errors import ConfigError, InvalidMessage
+from msg_bridge.transitions import Transitions
+from rl_agent.algorithms import ALGORITHMS
+from rl_agent.algorithms.bandits import LinUcb, LinUcbConfig, play
+from rl_agent.policy_file import load_arrays, restore, save_arrays
+from rl_env_sim.envs import make_env
+
+BERNOULLI_MEANS = [0.1, 0.3, 0.5, 0.7, 0.9]
+
+
+def info_of(env) -> EnvInfo:
+    return EnvInfo(env=env.name, num_envs=env.num_envs, observation_size=env.observation_size,
+                   num_actions=env.num_actions, num_states=env.num_states)
+
+
+def run(algorithm: str, env_name: str, runs: int, steps: int, seed: int = 1, **config):
+    """Play one registered strategy on ``runs`` independent problems; returns the env and the run."""
+    env = make_env(env_name, runs, max_episode_steps=steps)
+    entry = ALGORITHMS[algorithm]
+    agent = entry.build(info_of(env), entry.config(**config))
+    return env, play(env, agent, steps, seed)
+
+
+def test_bandit_regret_is_the_gap_to_the_best_arm():
+    env = make_env('bernoulli_bandit', 3, options={'means': BERNOULLI_MEANS})
+    env.reset(seed=0)
+    env.step(np.array([4, 0, 2]))
+    assert env.last_regret() == pytest.approx([0.0, 0.8, 0.4])
+
+
+def test_bandit_bernoulli_rewards_follow_the_arm_means():
+    env = make_env('bernoulli_bandit', 4000, options={'means': BERNOULLI_MEANS})
+    env.reset(seed=2)
+    arms = np.arange(4000) % 5
+    rewards = np.stack([env.step(arms).reward for _ in range(10)])
+    assert set(np.unique(rewards)) <= {0.0, 1.0}
+    observed = [rewards[:, arms == arm].mean() for arm in range(5)]
+    assert observed == pytest.approx(BERNOULLI_MEANS, abs=0.03)
+
+
+def test_bandit_problems_are_drawn_per_env_and_reproduced_by_the_seed():
+    first, second = make_env('gaussian_bandit', 8), make_env('gaussian_bandit', 8)
+    first.reset(seed=5)
+    second.reset(seed=5)
+    np.testing.assert_array_equal(first.means, second.means)
+    assert len(np.unique(first.means.argmax(axis=1))) > 1
+    first.reset()  # a reset without a seed restarts the same problems
+    np.testing.assert_array_equal(first.means, second.means)
+
+
+def test_bandit_episodes_are_truncated_runs_of_pulls_with_a_regret_free_restart():
+    env = make_env('gaussian_bandit', 2, max_episode_steps=3)
+    env.reset(seed=0)
+    results = [env.step(np.zeros(2)) for _ in range(4)]
+    assert [bool(r.truncated[0]) for r in results] == [False, False, True, False]
+    assert not any(r.terminated.any() for r in results)
+    assert bool(results[3].started[0]) and np.isnan(env.last_regret()).all()
+
+
+def test_contextual_bandit_regret_uses_the_context_of_the_pull():
+    env = make_env('contextual_bandit', 6, options={'num_arms': 4, 'context_size': 3})
+    context = env.reset(seed=1)
+    values = env.expected_rewards(context)
+    env.step(np.zeros(6))
+    assert env.last_regret() == pytest.approx(values.max(axis=1) - values[:, 0])
+
+
+@pytest.mark.parametrize('name, options, field', [
+    ('gaussian_bandit', {'arms': 3}, 'arms'),
+    ('bernoulli_bandit', {'means': [0.5, 1.5]}, 'means'),
+    ('contextual_bandit', {'context_size': 0}, 'context_size'),
+    ('gaussian_bandit', {'num_arms': 2.5}, 'num_arms'),
+])
+def test_bandit_options_are_checked_with_the_field_named(name, options, field):
+    with pytest.raises(ConfigError, match=field):
+        make_env(name, 1, options=options)
+
+
+def test_ground_truth_round_trips_and_rejects_a_bad_regret():
+    batch = GroundTruthBatch(np.array([0, 2]), np.array([3, 1]), np.array([7, 1]), np.array([0.25, 0.0]))
+    decoded = decode_ground_truth(encode_ground_truth(batch), num_envs=3)
+    for name in ('env_index', 'episode', 'step', 'regret'):
+        np.testing.assert_array_equal(getattr(decoded, name), getattr(batch, name))
+    bad = GroundTruthBatch(np.array([0]), np.array([0]), np.array([1]), np.array([np.nan]))
+    with pytest.raises(InvalidMessage, match='regret'):
+        decode_ground_truth(encode_ground_truth(bad))
+
+
+def test_linucb_sherman_morrison_matches_a_direct_ridge_solve():
+    rng = np.random.default_rng(0)
+    agent = LinUcb(2, 3, 4, LinUcbConfig(ridge=0.5))
+    count = 40
+    observation = rng.standard_normal((count, 4))
+    env, arm = rng.integers(2, size=count), rng.integers(3, size=count)
+    reward = rng.standard_normal(count)
+    zeros = np.zeros(count, dtype=bool)
+    agent.update(Transitions(observation, arm[:, None].astype(float), reward, observation, zeros, zeros,
+                             env, np.zeros(count, dtype=np.int64)))
+    features = agent.features(observation)
+    for e in range(2):
+        for a in range(3):
+            rows = (env == e) & (arm == a)
+            design = 0.5 * np.eye(5) + features[rows].T @ features[rows]
+            np.testing.assert_allclose(agent.a_inverse[e, a], np.linalg.inv(design), atol=1e-10)
+            np.testing.assert_allclose(agent.b[e, a], features[rows].T @ reward[rows], atol=1e-12)
+
+
+def test_bandit_agent_state_round_trips_through_a_policy_file(tmp_path):
+    env = make_env('bernoulli_bandit', 4, options={'means': BERNOULLI_MEANS})
+    entry = ALGORITHMS['ucb1']
+    agent = entry.build(info_of(env), entry.config())
+    play(env, agent, 50, seed=3)
+    save_arrays(tmp_path / 'ucb', agent.state(), agent.metadata())
+    fresh = entry.build(info_of(env), entry.config())
+    restore(fresh, tmp_path / 'ucb', 'ucb1')
+    np.testing.assert_array_equal(fresh.means(), agent.means())
+    assert fresh.counts.sum() == 4 * 50
+
+
+@pytest.mark.slow
+def test_bandit_testbed_ucb1_and_thompson_beat_epsilon_greedy():
+    """Sutton and Barto's 10-armed testbed: 2000 runs x 1000 pulls, arm means ~ N(0, 1), unit noise."""
+    last = {}
+    regret = {}
+    for algorithm in ('epsilon_greedy', 'ucb1', 'thompson'):
+        env, result = run(algorithm, 'gaussian_bandit', 2000, 1000)
+        last[algorithm] = result.reward[-100:].mean()
+        regret[algorithm] = result.regret.sum(axis=0).mean()
+    print(f'testbed, mean reward of the last 100 pulls: {last}; cumulative regret per run: {regret}')
+    assert 1.35 <= last['epsilon_greedy'] <= 1.45
+    assert last['ucb1'] > last['epsilon_greedy'] + 0.05
+    assert last['thompson'] > last['epsilon_greedy'] + 0.05
+    assert regret['thompson'] < regret['ucb1'] < regret['epsilon_greedy']
+
+
+def test_linucb_beats_context_free_strategies_on_the_contextual_bandit():
+    last, regret = {}, {}
+    for algorithm in ('linucb', 'ucb1', 'thompson'):
+        env, result = run(algorithm, 'contextual_bandit', 300, 400)
+        last[algorithm] = result.reward[-100:].mean()
+        regret[algorithm] = result.regret.sum(axis=0).mean()
+    print(f'contextual bandit, mean reward of the last 100 pulls: {last}; cumulative regret per run: {regret}')
+    assert last['linucb'] > max(last['ucb1'], last['thompson']) + 0.3
+    assert regret['linucb'] < 0.6 * min(regret['ucb1'], regret['thompson'])
+
+
+GROUND_TRUTH = re.compile(r'ground truth: pulls=\d+ cumulative_regret=\S+ pulls_per_env=(\S+) regret_per_env=(\S+)')
+
+
+@pytest.mark.slow
+def test_closed_loop_thompson_regret_grows_sublinearly_and_the_best_arm_dominates(launch, tmp_path):
+    num_envs, pulls = 16, 300
+    launch('env_sim', {'env': 'bernoulli_bandit', 'num_envs': num_envs, 'seed': 4, 'max_episode_steps': 25,
+                       'env_options': f"'{{means: {BERNOULLI_MEANS}}}'"})
+    learner = launch('learner', {'algorithm': 'thompson', 'policy_path': str(tmp_path / 'thompson'),
+                                 'max_steps': num_envs * pulls, 'log_every': num_envs, 'seed': 4})
+    learner.wait_for(r'training done after \d+ steps', timeout=60)
+    assert learner.interrupt(timeout=3.0) < 3.0
+    curve = np.array([[float(x) for x in match] for match in GROUND_TRUTH.findall(learner.output())])
+    pulls_seen, regret = curve[:, 0], curve[:, 1]
+    half = np.searchsorted(pulls_seen, pulls_seen[-1] / 2)
+    first_half, second_half = regret[half], regret[-1] - regret[half]
+    uniform = 0.4 * pulls_seen[-1]  # mean gap of a uniformly random arm
+    print(f'regret per env at {pulls_seen.tolist()} pulls: {regret.round(2).tolist()}')
+    assert pulls_seen[-1] >= pulls - 25
+    assert second_half < 0.5 * first_half
+    assert regret[-1] < 0.15 * uniform
+    arrays, metadata = load_arrays(tmp_path / 'thompson')
+    share = arrays['counts'][:, 4] / arrays['counts'].sum(axis=1)
+    assert metadata['posterior'] == 'beta'
+    assert (share > 0.6).all(), share
