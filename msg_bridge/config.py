@@ -73,9 +73,7 @@ def validate(config: Any) -> None:
             object.__setattr__(config, field.name, value)
         if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
             raise ConfigError(
-                f'{type(config).__name__}.{field.name} = {value!r}: expected a {expected.__name__}'
+                f'{type(config).__name__}.{field.name} = {value!r}: expected type {expected.__name__}'
             )
         if _bad(value, field):
-            raise ConfigError(
-                f'{type(config).__name__}.{field.name} = {value!r}: must be {describe(field)}'
-            )
+            raise ConfigError(f'{type(config).__name__}.{field.name} = {value!r}: must be {describe(field)}')

@@ -15,7 +15,6 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 
 from msg_bridge.config import describe
-from msg_bridge.errors import ConfigError
 
 __all__ = ['declare_config']
 
@@ -39,23 +38,22 @@ def _descriptor(field: dataclasses.Field) -> ParameterDescriptor:
 def declare_config(node: Node, config_class: type[Config], **overrides: Any) -> Config:
     """Declare one parameter per config field and build the config from their values.
 
-    The descriptor carries the range, so ``ros2 param describe`` shows it; a
-    value rclpy refuses, or one the config's own validation refuses, becomes the
-    same one-line ConfigError.
+    Each parameter is first read untyped, so a wrong type or range is refused
+    by the config's own validation with the same one-line ConfigError as
+    in-process (naming the parameter, the value and the allowed range); it is
+    then declared again with its type, description and range, which
+    ``ros2 param describe`` shows and ``set_parameters`` enforces.
 
-    :raises ConfigError: naming the parameter and its allowed values.
+    :raises ConfigError: naming the parameter, its value and its allowed values.
     """
+    fields = [field for field in dataclasses.fields(config_class) if 'help' in field.metadata]
     values = {}
-    for field in dataclasses.fields(config_class):
-        if 'help' not in field.metadata:
-            continue
+    for field in fields:
         default = overrides.get(field.name, field.default)
-        try:
-            parameter = node.declare_parameter(field.name, default, _descriptor(field))
-        except Exception:  # rclpy raises several types for a wrongly typed or ranged value
-            raise ConfigError(
-                f'parameter {field.name}: invalid value, must be {describe(field)} '
-                f'(default {field.default!r})'
-            ) from None
-        values[field.name] = parameter.value
-    return config_class(**values)
+        untyped = ParameterDescriptor(dynamic_typing=True)
+        values[field.name] = node.declare_parameter(field.name, default, untyped).value
+        node.undeclare_parameter(field.name)
+    config = config_class(**values)
+    for field in fields:
+        node.declare_parameter(field.name, getattr(config, field.name), _descriptor(field))
+    return config

@@ -137,7 +137,7 @@ def test_policy_file_round_trip_and_refusals(tmp_path):
 def test_config_validation_names_the_field():
     with pytest.raises(ConfigError, match=r'QLearningConfig.gamma = 1.5: must be in \[0.0, 1.0\]'):
         QLearningConfig(gamma=1.5)
-    with pytest.raises(ConfigError, match=r'QLearningConfig.epsilon_decay_steps = 0.5: expected a int'):
+    with pytest.raises(ConfigError, match=r'QLearningConfig.epsilon_decay_steps = 0.5: expected type int'):
         QLearningConfig(epsilon_decay_steps=0.5)
     assert QLearningConfig(alpha=1).alpha == 1.0
 
@@ -150,5 +150,5 @@ def test_config_validation_names_the_field():
         def __post_init__(self):
             validate(self)
 
-    with pytest.raises(ConfigError, match='Choice.mode = .c.: must be one of a, b'):
+    with pytest.raises(ConfigError, match="Choice.mode = 'c': must be one of a, b"):
         Choice(mode='c')
