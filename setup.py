@@ -5,6 +5,10 @@ EXECUTABLES = {
     'env_sim': 'rl_env_sim.node:main',
     'learner': 'rl_agent.learner_node:main',
     'replay_buffer': 'rl_agent.replay_node:main',
+    'recorder': 'msg_bridge.recorder_node:main',
+    'player': 'msg_bridge.player_node:main',
+    'bag': 'msg_bridge.bag_cli:main',
+    'fitted_q': 'rl_agent.fitted_q:main',
 }
 
 setup(
