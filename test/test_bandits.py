@@ -23,11 +23,11 @@ def info_of(env) -> EnvInfo:
                    num_actions=env.num_actions, num_states=env.num_states)
 
 
-def run(algorithm: str, env_name: str, runs: int, steps: int, seed: int = 1, **config):
+def run(algorithm: str, env_name: str, runs: int, steps: int, seed: int = 1, seed_of_agent: int = 0, **config):
     """Play one registered strategy on ``runs`` independent problems; returns the env and the run."""
     env = make_env(env_name, runs, max_episode_steps=steps)
     entry = ALGORITHMS[algorithm]
-    agent = entry.build(info_of(env), entry.config(**config))
+    agent = entry.build(info_of(env), entry.config(seed=seed_of_agent, **config))
     return env, play(env, agent, steps, seed)
 
 
@@ -127,6 +127,12 @@ def test_bandit_agent_state_round_trips_through_a_policy_file(tmp_path):
     assert fresh.counts.sum() == 4 * 50
 
 
+def test_thompson_samples_are_independent_of_an_env_with_the_same_seed():
+    # env_sim and the learner both default to seed 0: a shared stream would hand the sampler the true means.
+    env, result = run('thompson', 'gaussian_bandit', 2000, 1, seed=0, seed_of_agent=0)
+    assert (result.regret[0] == 0).mean() < 0.2
+
+
 @pytest.mark.slow
 def test_bandit_testbed_ucb1_and_thompson_beat_epsilon_greedy():
     """Sutton and Barto's 10-armed testbed: 2000 runs x 1000 pulls, arm means ~ N(0, 1), unit noise."""
@@ -163,7 +169,7 @@ def test_closed_loop_thompson_regret_grows_sublinearly_and_the_best_arm_dominate
     launch('env_sim', {'env': 'bernoulli_bandit', 'num_envs': num_envs, 'seed': 4, 'max_episode_steps': 25,
                        'env_options': f"'{{means: {BERNOULLI_MEANS}}}'"})
     learner = launch('learner', {'algorithm': 'thompson', 'policy_path': str(tmp_path / 'thompson'),
-                                 'max_steps': num_envs * pulls, 'log_every': num_envs, 'seed': 4})
+                                 'max_steps': num_envs * pulls, 'log_every': num_envs, 'seed': 5})
     learner.wait_for(r'training done after \d+ steps', timeout=60)
     assert learner.interrupt(timeout=3.0) < 3.0
     curve = np.array([[float(x) for x in match] for match in GROUND_TRUTH.findall(learner.output())])

@@ -10,6 +10,11 @@ whole step batch in env order; ``update`` finds each move's row by its
 batch step. Epsilon-greedy, UCB1 and Thompson sampling ignore the
 observation (they are context-free); LinUCB reads it as the context.
 
+The generators are seeded with ``(seed, AGENT_STREAM)``, not the bare seed:
+env_sim's default seed and the agents' are both 0, and a Thompson sampler
+drawing from ``default_rng(0)`` would sample exactly the arm means the env
+drew from ``default_rng(0)``, a perfect and silent cheat.
+
 ``play`` runs a strategy against a batched env in-process (no ROS), for the
 testbed, the benchmark curve and the tests.
 """
@@ -78,6 +83,14 @@ class LinUcbConfig:
         validate(self)
 
 
+AGENT_STREAM = 0xBA
+"""Second word of every bandit agent's seed, so it never shares a stream with an env of the same seed."""
+
+
+def _generator(seed: int) -> np.random.Generator:
+    return np.random.default_rng([seed, AGENT_STREAM])
+
+
 def _greedy(scores: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return epsilon_greedy(scores, 0.0, rng)
 
@@ -91,7 +104,7 @@ class _ArmStatistics:
         self.config = config
         self.counts = np.zeros((num_envs, num_arms))
         self.sums = np.zeros((num_envs, num_arms))
-        self.rng = np.random.default_rng(seed)
+        self.rng = _generator(seed)
         self.steps = 0
 
     def means(self, unpulled: float = 0.0) -> np.ndarray:
@@ -195,7 +208,7 @@ class LinUcb:
                                          (num_envs, num_arms, features, features)).copy()
         self.b = np.zeros((num_envs, num_arms, features))
         self.counts = np.zeros((num_envs, num_arms))
-        self.rng = np.random.default_rng(config.seed)
+        self.rng = _generator(config.seed)
         self.steps = 0
 
     @staticmethod
