@@ -310,15 +310,16 @@ class ExtraTreesRegressor:
     """One scikit-learn extra-trees forest per action (Ernst et al.'s settings by default)."""
 
     def __init__(self, observation: np.ndarray, action: np.ndarray, num_actions: int, config: FittedQConfig):
+        from sklearn.ensemble import ExtraTreesRegressor as Forest
+
+        self.forest_class = Forest  # imported here, so no iteration's time counts the import
         self.observation, self.action, self.num_actions, self.config = observation, action, num_actions, config
 
     def fit(self, target: np.ndarray) -> ForestQ:
-        from sklearn.ensemble import ExtraTreesRegressor as Forest
-
         forests = []
         for a in range(self.num_actions):
             chosen = self.action == a
-            forest = Forest(n_estimators=self.config.trees, min_samples_leaf=self.config.min_samples_leaf,
+            forest = self.forest_class(n_estimators=self.config.trees, min_samples_leaf=self.config.min_samples_leaf,
                             random_state=self.config.seed + a, n_jobs=1)
             forests.append(forest.fit(self.observation[chosen], target[chosen]))
 

@@ -1,0 +1,299 @@
+"""The ``fitted_q`` command: offline fitted Q iteration on recorded bags.
+
+``fitted_q train BAG... --out DIR`` reads the step topic of every bag (through
+``msg_bridge.bag``, the one reader), fits Q on the training episodes with a
+progress bar, validates on the held-out ones, and writes to DIR the policy
+(``policy.npz`` + ``policy.json``, no pickle, served by the learner node with
+``algorithm:=fitted_q mode:=eval policy_path:=DIR/policy``), ``loss.png``
+(training and held-out loss per iteration) and ``summary.json``; it prints a
+summary table. ``fitted_q evaluate DIR [BAG...]`` estimates the saved
+policy's value offline by FQE on bags, and on the sim env the bags named
+(their ``/rl/env_info``): exactly where the env has a known model, by greedy
+episodes otherwise. No ROS import: bags are read as files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from msg_bridge import bag
+from msg_bridge.codec import EnvInfo
+from msg_bridge.config import describe
+from msg_bridge.errors import BagError, ConfigError, PolicyFileError, RlError
+from msg_bridge.transitions import Transitions
+from rl_agent.algorithms.fitted_q import (
+    FitResult,
+    FittedQAgent,
+    FittedQConfig,
+    check_transitions,
+    episode_returns,
+    fitted_q_evaluation,
+    fitted_q_iteration,
+    merge_datasets,
+)
+from rl_agent.policy_file import load_arrays, save_arrays
+
+__all__ = ['Dataset', 'load_dataset', 'train', 'evaluate', 'main']
+
+POLICY = 'policy'
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    data: Transitions
+    info: EnvInfo | None
+    num_actions: int
+    num_states: int | None
+    sources: list[str]
+
+
+def _infer_counts(data: Transitions, info: EnvInfo | None) -> tuple[int, int | None]:
+    """Action and state counts from the env description, else from the data themselves."""
+    if info is not None and info.num_actions is not None:
+        return info.num_actions, info.num_states
+    num_actions = int(data.action[:, 0].max()) + 1
+    both = np.concatenate([data.observation, data.next_observation])
+    discrete = both.shape[1] == 1 and bool(np.all(both == np.floor(both))) and bool(np.all(both >= 0))
+    return num_actions, int(both.max()) + 1 if discrete else None
+
+
+def load_dataset(paths: list[str], topic: str = bag.STEP_TOPIC) -> Dataset:
+    """The transitions of every bag, merged, and the env they name.
+
+    :raises BagError: an unreadable bag, no step topic, an empty bag, bad
+        values, or bags of different envs or observation sizes.
+    """
+    parts, infos = [], {}
+    for path in paths:
+        data = bag.transitions(path, topic)
+        info = bag.env_info(path)
+        check_transitions(data, f'{path} ({topic})', info.num_actions if info else None)
+        parts.append((str(path), data))
+        if info is not None:
+            infos[str(path)] = info
+    merged = merge_datasets(parts)
+    names = {(info.env, json.dumps(info.options, sort_keys=True)) for info in infos.values()}
+    if len(names) > 1:
+        listing = ', '.join(f'{path}: {info.env} {info.options}' for path, info in infos.items())
+        raise BagError(f'the bags hold different envs ({listing}): one env per training run')
+    info = next(iter(infos.values()), None)
+    num_actions, num_states = _infer_counts(merged, info)
+    return Dataset(merged, info, num_actions, num_states, [str(path) for path in paths])
+
+
+# Reports
+
+
+def sim_evaluation(agent: FittedQAgent, info: EnvInfo | None, gamma: float, episodes: int,
+                   seed: int) -> dict | None:
+    """Exact value (known model) or mean greedy return on the sim env the bags named; None without one."""
+    from rl_agent.evaluation import evaluate
+    from rl_env_sim.envs import make_env
+
+    if info is None:
+        return None
+    try:
+        env = make_env(info.env, min(info.num_envs, 16), info.max_episode_steps, info.options)
+    except ConfigError:
+        return None
+    return evaluate(agent, env, gamma, episodes, seed).as_dict()
+
+
+def plot_losses(result: FitResult, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use('Agg')
+    from matplotlib import pyplot
+
+    iterations = [record.iteration for record in result.history]
+    figure, axes = pyplot.subplots(figsize=(6, 3.5))
+    axes.plot(iterations, [record.train_loss for record in result.history], label='training')
+    axes.plot(iterations, [record.holdout_loss for record in result.history], label='held out')
+    axes.set_yscale('log')
+    axes.set_xlabel('iteration')
+    axes.set_ylabel('mean squared Bellman error')
+    axes.set_title(f'fitted Q ({result.config.regressor}, gamma {result.config.gamma})')
+    axes.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    pyplot.close(figure)
+
+
+def _table(rows: list[tuple[str, str]]) -> str:
+    width = max(len(name) for name, _ in rows)
+    return '\n'.join(f'  {name:<{width}}  {value}' for name, value in rows)
+
+
+def _number(value: float | None) -> str:
+    return 'n/a' if value is None or not np.isfinite(value) else f'{value:.6g}'
+
+
+def summary_rows(summary: dict) -> list[tuple[str, str]]:
+    rows = [
+        ('transitions', f'{summary["transitions"]} ({summary["holdout_transitions"]} held out)'),
+        ('episodes', f'{summary["episodes"]} ({summary["holdout_episodes"]} held out)'),
+        ('regressor', summary['regressor']),
+        ('iterations', f'{summary["iterations"]} (stopped by {summary["stopped"]}, kept {summary["kept"]})'),
+        ('seconds per iteration', _number(summary['seconds_per_iteration'])),
+        ('training loss', _number(summary['train_loss'])),
+        ('held-out loss', _number(summary['holdout_loss'])),
+        ('behaviour mean return', _number(summary['behaviour_return'])),
+        ('FQE start value (held out)', _number(summary.get('fqe_start_value'))),
+    ]
+    sim = summary.get('sim')
+    if sim and sim['method'] == 'exact':
+        rows.append(('exact start value', f'{_number(sim["value"])} of optimal {_number(sim["optimal"])} '
+                                          f'({100 * sim["ratio"]:.1f}%)'))
+    elif sim:
+        rows.append(('greedy mean return', f'{_number(sim["value"])} over {sim["episodes"]} episodes on {sim["env"]}'))
+    return rows
+
+
+# Commands
+
+
+def _progress_bar(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc='fitted Q', unit='it', disable=not enabled, file=sys.stderr)
+
+    def update(record) -> None:
+        bar.update(1)
+        bar.set_postfix(train=f'{record.train_loss:.3g}', held_out=f'{record.holdout_loss:.3g}', refresh=False)
+
+    return bar, update
+
+
+def train(dataset: Dataset, config: FittedQConfig, out: str | Path, *, progress: bool = True,
+          episodes: int = 200) -> dict:
+    """Fit, evaluate, and write the policy, the loss plot and the summary to ``out``; returns the summary."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    bar, update = _progress_bar(config.iterations, progress)
+    started = time.perf_counter()
+    with bar:
+        result = fitted_q_iteration(dataset.data, config, dataset.num_actions, dataset.num_states, update)
+    seconds = time.perf_counter() - started
+    agent = FittedQAgent(dataset.num_actions, dataset.num_states, config)
+    agent.q = result.q
+    held = dataset.data.select(result.holdout)
+    last = result.history[result.best_iteration - 1]
+    summary = {
+        'transitions': len(dataset.data), 'holdout_transitions': len(held),
+        'episodes': len(np.unique(np.column_stack([dataset.data.env_index, dataset.data.episode]), axis=0)),
+        'holdout_episodes': len(np.unique(np.column_stack([held.env_index, held.episode]), axis=0)),
+        'regressor': config.regressor, 'iterations': len(result.history), 'stopped': result.stopped,
+        'kept': result.best_iteration, 'seconds': seconds, 'seconds_per_iteration': seconds / len(result.history),
+        'train_loss': last.train_loss, 'holdout_loss': last.holdout_loss,
+        'behaviour_return': float(np.mean(episode_returns(dataset.data))) if episode_returns(dataset.data).size
+        else None,
+    }
+    if len(held):
+        fqe = fitted_q_evaluation(held, result.policy, config, dataset.num_actions, dataset.num_states)
+        summary['fqe_start_value'] = fqe['fqe/start_value']
+    summary['sim'] = sim_evaluation(agent, dataset.info, config.gamma, episodes, config.seed)
+    metadata = {
+        **agent.metadata(), 'steps': len(dataset.data), 'bags': dataset.sources,
+        'env': dataclasses.asdict(dataset.info) if dataset.info else None,
+        'num_actions': dataset.num_actions, 'num_states': dataset.num_states,
+        'history': [dataclasses.asdict(record) for record in result.history], 'summary': summary,
+    }
+    save_arrays(out / POLICY, agent.state(), metadata)
+    plot_losses(result, out / 'loss.png')
+    (out / 'summary.json').write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def load_policy(policy_dir: str | Path) -> tuple[FittedQAgent, dict]:
+    """The agent a ``fitted_q train`` run saved, and its metadata.
+
+    :raises PolicyFileError: a missing file, or one another algorithm wrote.
+    """
+    path = Path(policy_dir)
+    path = path / POLICY if path.is_dir() else path
+    arrays, metadata = load_arrays(path)
+    if metadata.get('algorithm') != 'fitted_q':
+        raise PolicyFileError(f'{path}: holds a {metadata.get("algorithm")!r} policy, not a fitted_q one')
+    config = FittedQConfig(**metadata['config'])
+    agent = FittedQAgent(metadata['num_actions'], metadata['num_states'], config)
+    agent.load_state(arrays)
+    return agent, metadata
+
+
+def evaluate(policy_dir: str | Path, bags: list[str], *, episodes: int = 200, seed: int = 0) -> dict:
+    """FQE of the saved greedy policy on ``bags`` (if any), and its value on the sim env it was fitted for."""
+    agent, metadata = load_policy(policy_dir)
+    config = agent.config
+    report: dict = {'regressor': agent.q.kind, 'gamma': config.gamma}
+    if bags:
+        dataset = load_dataset(bags)
+        policy = functools.partial(agent.act, explore=False)
+        report.update(fitted_q_evaluation(dataset.data, policy, config, agent.num_actions, agent.num_states))
+    info = EnvInfo(**metadata['env']) if metadata.get('env') else None
+    report['sim'] = sim_evaluation(agent, info, config.gamma, episodes, seed)
+    return report
+
+
+def _add_config_options(parser: argparse.ArgumentParser) -> None:
+    """One option per FittedQConfig field, with the field's help and allowed values."""
+    for field in dataclasses.fields(FittedQConfig):
+        if field.name in ('epsilon', 'refit_every'):
+            continue  # online settings: the learner node's parameters
+        parser.add_argument(f'--{field.name.replace("_", "-")}', dest=field.name, type=type(field.default),
+                            default=field.default,
+                            help=f'{field.metadata["help"]}; {describe(field)} (default {field.default})')
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='fitted_q', description='Offline fitted Q iteration on rosbag2 bags.')
+    commands = parser.add_subparsers(dest='command', required=True)
+    train_parser = commands.add_parser('train', help='fit Q on bags and save the greedy policy')
+    train_parser.add_argument('bags', nargs='+', help='bag directories (or .mcap files) with /rl/step')
+    train_parser.add_argument('--out', required=True, help='directory for policy.npz/.json, loss.png, summary.json')
+    train_parser.add_argument('--topic', default=bag.STEP_TOPIC, help='step topic (default %(default)s)')
+    train_parser.add_argument('--episodes', type=int, default=200, help='greedy episodes on the sim env '
+                              'when it has no known model (default %(default)s)')
+    train_parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    _add_config_options(train_parser)
+    evaluate_parser = commands.add_parser('evaluate', help='evaluate a saved fitted policy')
+    evaluate_parser.add_argument('policy', help='the --out directory of a train run (or its policy file)')
+    evaluate_parser.add_argument('bags', nargs='*', help='bags for fitted-Q evaluation (FQE), offline')
+    evaluate_parser.add_argument('--episodes', type=int, default=200, help='greedy episodes on the sim env')
+    evaluate_parser.add_argument('--seed', type=int, default=0, help='seed of the greedy episodes')
+    return parser
+
+
+def _run(options: argparse.Namespace) -> None:
+    if options.command == 'train':
+        names = [field.name for field in dataclasses.fields(FittedQConfig) if hasattr(options, field.name)]
+        config = FittedQConfig(**{name: getattr(options, name) for name in names})
+        dataset = load_dataset(options.bags, options.topic)
+        summary = train(dataset, config, options.out, progress=not options.no_progress,
+                        episodes=options.episodes)
+        print(f'fitted_q train: {", ".join(dataset.sources)} -> {options.out}')
+        print(_table(summary_rows(summary)))
+    else:
+        print(json.dumps(evaluate(options.policy, options.bags, episodes=options.episodes, seed=options.seed),
+                         indent=2))
+
+
+def main(argv: list[str] | None = None) -> int:
+    options = _parser().parse_args(argv)
+    try:
+        _run(options)
+    except RlError as error:
+        print(f'fitted_q: error: {error}', file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,135 @@
+"""The ``fitted_q`` command on rosbag2 bags: train, evaluate, and the errors it names.
+
+The bags are written with ``msg_bridge.bag.Writer`` from a seeded
+random-policy rollout of the sim env (one step message per batch step and the
+latched ``/rl/env_info``, as the recorder writes them); the shipped bags in
+``bags/`` are used instead where they exist.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from msg_bridge import bag
+from msg_bridge.bag_schema import encode_float64_multiarray, encode_string
+from msg_bridge.codec import EnvInfo, step_columns_label
+from rl_agent.algorithms.fitted_q import collect_rows
+from rl_agent.fitted_q import load_policy, main
+from rl_env_sim.envs import make_env
+
+STEP_TYPE = 'std_msgs/msg/Float64MultiArray'
+SHIPPED = Path(__file__).resolve().parent.parent / 'bags'
+
+
+def write_bag(path: Path, rows: np.ndarray, num_envs: int, observation_size: int, info: EnvInfo | None,
+              step_topic: str = bag.STEP_TOPIC) -> Path:
+    """One step message per batch step (``num_envs`` consecutive rows), and the env description."""
+    label = step_columns_label(1, observation_size)
+    with bag.Writer(path) as writer:
+        if info is not None:
+            writer.add_topic(bag.ENV_INFO_TOPIC, 'std_msgs/msg/String')
+            writer.write(bag.ENV_INFO_TOPIC, encode_string(json.dumps(asdict(info))), 1)
+        writer.add_topic(step_topic, STEP_TYPE)
+        for index, start in enumerate(range(0, len(rows), num_envs)):
+            writer.write(step_topic, encode_float64_multiarray(rows[start:start + num_envs], label), 10 + index)
+    return path
+
+
+def random_bag(tmp_path: Path, name: str, num_envs: int, steps: int, seed: int = 1, **kwargs) -> Path:
+    env = make_env(name, num_envs)
+    rng = np.random.default_rng(seed)
+    rows = collect_rows(env, lambda observation: rng.integers(env.num_actions, size=len(observation)), steps, seed)
+    info = EnvInfo(env=name, num_envs=num_envs, observation_size=env.observation_size, num_actions=env.num_actions,
+                   num_states=env.num_states, max_episode_steps=env.max_episode_steps, seed=seed)
+    return write_bag(tmp_path / f'{name}-{seed}', rows, num_envs, env.observation_size, info, **kwargs)
+
+
+def dataset_bag(tmp_path: Path, name: str, shipped: str, num_envs: int, steps: int) -> Path:
+    """The shipped random-policy bag where there is one, else one recorded here."""
+    path = SHIPPED / shipped
+    return path if (path / 'metadata.yaml').exists() else random_bag(tmp_path, name, num_envs, steps)
+
+
+def train(tmp_path: Path, bags: list[Path], *options: str) -> dict:
+    out = tmp_path / 'fit'
+    assert main(['train', *map(str, bags), '--out', str(out), '--no-progress', *options]) == 0
+    return json.loads((out / 'summary.json').read_text())
+
+
+def test_fitted_q_cli_frozen_lake_bag_reaches_99_percent(tmp_path, capsys):
+    # FrozenLake-v1: 4x4, slippery, 100-step limit; exact values at gamma 0.99.
+    bags = [dataset_bag(tmp_path, 'FrozenLake-v1', 'frozenlake_random', 32, 500)]
+    summary = train(tmp_path, bags, '--gamma', '0.99', '--iterations', '2000')
+    assert summary['sim']['method'] == 'exact'
+    assert summary['sim']['ratio'] >= 0.99
+    printed = capsys.readouterr().out
+    assert 'exact start value' in printed and 'held-out loss' in printed
+    out = tmp_path / 'fit'
+    assert (out / 'loss.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    agent, metadata = load_policy(out)
+    assert metadata['algorithm'] == 'fitted_q' and len(metadata['history']) == summary['iterations']
+    assert agent.q.kind == 'tabular'
+
+
+def test_fitted_q_cli_cliff_walking_bag_is_optimal(tmp_path):
+    bags = [dataset_bag(tmp_path, 'CliffWalking-v1', 'cliffwalking_random', 32, 800)]
+    summary = train(tmp_path, bags, '--gamma', '0.99', '--iterations', '500')
+    assert summary['sim']['ratio'] == pytest.approx(1.0)
+    assert main(['evaluate', str(tmp_path / 'fit'), '--episodes', '4']) == 0
+    # The greedy return on the sim env: 13 steps of -1 along the cliff.
+    agent, _ = load_policy(tmp_path / 'fit')
+    from rl_agent.algorithms.fitted_q import monte_carlo_returns
+
+    returns = monte_carlo_returns(make_env('CliffWalking-v1', 4), lambda o: agent.act(o, explore=False), 4, 0.99, 0)
+    assert returns['mc/mean_return'] == -13.0
+
+
+def test_fitted_q_cli_two_bags_and_evaluate_fqe(tmp_path, capsys):
+    bags = [random_bag(tmp_path, 'FrozenLake-v1', 16, 300, seed=1), random_bag(tmp_path, 'FrozenLake-v1', 16, 300,
+                                                                               seed=2)]
+    summary = train(tmp_path, bags, '--iterations', '2000')
+    capsys.readouterr()
+    assert main(['evaluate', str(tmp_path / 'fit'), str(bags[1])]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report['fqe/start_value'] == pytest.approx(summary['sim']['value'], rel=0.2)
+
+
+def test_fitted_q_cli_empty_bag_named(tmp_path, capsys):
+    empty = write_bag(tmp_path / 'empty', np.empty((0, 8)), 4, 1, None)
+    assert main(['train', str(empty), '--out', str(tmp_path / 'fit'), '--no-progress']) == 2
+    error = capsys.readouterr().err
+    assert f'{empty} (/rl/step): no transitions' in error and 'Traceback' not in error
+
+
+def test_fitted_q_cli_bag_without_step_topic_named(tmp_path, capsys):
+    other = random_bag(tmp_path, 'FrozenLake-v1', 4, 10, step_topic='/other/step')
+    assert main(['train', str(other), '--out', str(tmp_path / 'fit'), '--no-progress']) == 2
+    assert f'{other}: no topic /rl/step' in capsys.readouterr().err
+
+
+def test_fitted_q_cli_nan_reward_named(tmp_path, capsys):
+    env = make_env('FrozenLake-v1', 2)
+    rows = collect_rows(env, lambda observation: np.zeros(len(observation), np.int64), 20, 0)
+    rows[7, 3] = np.nan
+    path = write_bag(tmp_path / 'nan', rows, 2, 1, None)
+    assert main(['train', str(path), '--out', str(tmp_path / 'fit'), '--no-progress']) == 2
+    assert 'reward in row 7 is nan' in capsys.readouterr().err
+
+
+def test_fitted_q_cli_mixed_observation_sizes_named(tmp_path, capsys):
+    lake = random_bag(tmp_path, 'FrozenLake-v1', 2, 20)
+    cart = random_bag(tmp_path, 'CartPole-v1', 2, 20)
+    assert main(['train', str(lake), str(cart), '--out', str(tmp_path / 'fit'), '--no-progress']) == 2
+    assert f'observation sizes differ between data sets ({lake}: 1, {cart}: 4)' in capsys.readouterr().err
+
+
+def test_fitted_q_cli_unknown_regressor_named(tmp_path, capsys):
+    lake = random_bag(tmp_path, 'FrozenLake-v1', 2, 20)
+    assert main(['train', str(lake), '--out', str(tmp_path / 'fit'), '--regressor', 'svm']) == 2
+    assert "FittedQConfig.regressor = 'svm': must be one of tabular, linear, extra_trees, neural" in \
+        capsys.readouterr().err
