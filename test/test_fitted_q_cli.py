@@ -133,3 +133,14 @@ def test_fitted_q_cli_unknown_regressor_named(tmp_path, capsys):
     assert main(['train', str(lake), '--out', str(tmp_path / 'fit'), '--regressor', 'svm']) == 2
     assert "FittedQConfig.regressor = 'svm': must be one of tabular, linear, extra_trees, neural" in \
         capsys.readouterr().err
+
+
+def test_fitted_q_learner_node_serves_a_fitted_policy(tmp_path, launch):
+    bags = [random_bag(tmp_path, 'CliffWalking-v1', 32, 800)]
+    train(tmp_path, bags, '--iterations', '500')
+    launch('env_sim', {'env': 'CliffWalking-v1', 'num_envs': 4})
+    learner = launch('learner', {'algorithm': 'fitted_q', 'mode': 'eval',
+                                 'policy_path': str(tmp_path / 'fit' / 'policy'), 'log_every': 8})
+    match = learner.wait_for(r'episodes=\d+ steps=\d+ mean_return=(-?[\d.]+)', timeout=30)
+    assert float(match.group(1)) == -13.0
+    assert 'loaded' in learner.output()
