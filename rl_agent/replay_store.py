@@ -86,7 +86,7 @@ class ReplayStore:
         self.prioritized = prioritized
         self.alpha, self.beta, self.epsilon = alpha, beta, epsilon
         self.rng = np.random.default_rng(seed)
-        self.columns = self._allocate()
+        self._allocate()
         self.position = 0
         self.size = 0
         self.adds = 0
@@ -95,18 +95,21 @@ class ReplayStore:
         self.tree = SumTree(self.capacity) if prioritized else None
         self.max_priority = 1.0
 
-    def _allocate(self) -> dict[str, np.ndarray]:
-        capacity, obs, act = self.capacity, self.observation_size, self.action_size
-        return {
-            'observation': np.zeros((capacity, obs)),
-            'action': np.zeros((capacity, act)),
-            'reward': np.zeros(capacity),
-            'next_observation': np.zeros((capacity, obs)),
-            'terminated': np.zeros(capacity, dtype=bool),
-            'truncated': np.zeros(capacity, dtype=bool),
-            'env_index': np.zeros(capacity, dtype=np.int64),
-            'episode': np.zeros(capacity, dtype=np.int64),
-        }
+    def _allocate(self) -> None:
+        """One packed record per slot, and a writable view of each field as a column.
+
+        A random mini-batch then touches one 98-byte record per row (for 4-float
+        observations) instead of eight separate arrays, which is what bounds
+        sampling speed once the window no longer fits in the cache.
+        """
+        obs, act = (self.observation_size,), (self.action_size,)
+        layout = np.dtype([
+            ('observation', np.float64, obs), ('action', np.float64, act), ('reward', np.float64),
+            ('next_observation', np.float64, obs), ('terminated', np.bool_), ('truncated', np.bool_),
+            ('env_index', np.int64), ('episode', np.int64),
+        ])
+        self.records = np.zeros(self.capacity, dtype=layout)
+        self.columns = {name: self.records[name] for name in COLUMNS}
 
     def __len__(self) -> int:
         return self.size
@@ -115,7 +118,7 @@ class ReplayStore:
     def nbytes(self) -> int:
         """Bytes held by the columns (and the sum-tree, when prioritized)."""
         tree = self.tree.nbytes if self.tree is not None else 0
-        return sum(column.nbytes for column in self.columns.values()) + tree
+        return self.records.nbytes + tree
 
     def stats(self) -> dict[str, int]:
         """Counters: transitions held, added in total, pushed out, and handed out by sampling."""
@@ -143,7 +146,8 @@ class ReplayStore:
 
     def gather(self, indices: np.ndarray) -> Transitions:
         """The transitions in the given slots (copies, safe to keep)."""
-        return Transitions(*(self.columns[name][indices] for name in COLUMNS))
+        rows = np.take(self.records, indices)
+        return Transitions(*(np.ascontiguousarray(rows[name]) for name in COLUMNS))
 
     def sample(self, batch_size: int) -> Transitions:
         """A mini-batch drawn with replacement (uniformly, or by priority in prioritized mode).
@@ -221,7 +225,7 @@ class ReplayStore:
                             ('action', self.action_size)):
             if arrays[name].ndim != 2 or arrays[name].shape[1] != width:
                 raise PolicyFileError(f'{path}: {name} has shape {arrays[name].shape}, expected (n, {width})')
-        self.columns = self._allocate()
+        self._allocate()
         self.position = self.size = 0
         if self.tree is not None:
             self.tree = SumTree(self.capacity)

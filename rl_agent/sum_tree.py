@@ -51,8 +51,11 @@ class SumTree:
         """
         node = self.leaf_base + np.asarray(slots, dtype=np.int64)
         self.nodes[node] = priorities
+        node = np.unique(node)  # sorted once; parents of sorted nodes stay sorted
         for _ in range(self.depth):
-            node = np.unique(node >> 1)
+            node = node >> 1
+            if len(node) > 1:
+                node = node[np.append(True, node[1:] != node[:-1])]
             self.nodes[node] = self.nodes[2 * node] + self.nodes[2 * node + 1]
 
     def find(self, values: np.ndarray) -> np.ndarray:
