@@ -146,7 +146,7 @@ def test_bellman_target_bootstraps_after_truncation_but_not_termination():
 
 def linear_one_hot(**overrides) -> QApprox:
     """A linear Q over one-hot states, all Q = 10, replaying only the move just made."""
-    settings = dict(features='one_hot', hidden='0', optimizer='sgd', learning_rate=0.5, gamma=0.5,
+    settings = dict(features='one_hot', hidden_layers=0, optimizer='sgd', learning_rate=0.5, gamma=0.5,
                     batch_size=1, learning_starts=1, replay_capacity=1, target_every=1000, max_gradient_norm=0.0)
     config = QApproxConfig(**{**settings, **overrides})
     agent = build_q_approx(EnvInfo(env='chain', num_envs=1, observation_size=1, num_actions=2, num_states=3),
@@ -187,11 +187,11 @@ def test_replay_is_a_sliding_window_of_1000_paced_by_transitions_per_update():
 
 
 def test_q_approx_policy_file_round_trip(tmp_path):
-    agent = build_q_approx(CARTPOLE, QApproxConfig(features='tiles', hidden='16', seed=4))
+    agent = build_q_approx(CARTPOLE, QApproxConfig(features='tiles', hidden_layers=1, hidden_units=16, seed=4))
     save_arrays(tmp_path / 'q', agent.state(), agent.metadata())
     arrays, _ = load_arrays(tmp_path / 'q')
     assert arrays['weight_0'].shape == (8 * 9**4, 16)
-    other = build_q_approx(CARTPOLE, QApproxConfig(features='tiles', hidden='16', seed=5))
+    other = build_q_approx(CARTPOLE, QApproxConfig(features='tiles', hidden_layers=1, hidden_units=16, seed=5))
     restore(other, tmp_path / 'q', 'q_approx')
     observation = np.random.default_rng(0).normal(size=(5, 4))
     assert np.array_equal(other.q_values(observation), agent.q_values(observation))
@@ -199,8 +199,8 @@ def test_q_approx_policy_file_round_trip(tmp_path):
 
 
 def test_q_approx_config_refuses_bad_values():
-    with pytest.raises(ConfigError, match='hidden'):
-        QApproxConfig(hidden='64,x')
+    with pytest.raises(ConfigError, match='hidden_units'):
+        QApproxConfig(hidden_units=0)
     with pytest.raises(ConfigError, match='learning_rate'):
         QApproxConfig(learning_rate=-1.0)
     with pytest.raises(ConfigError, match='one_hot'):

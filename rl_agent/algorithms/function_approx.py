@@ -29,13 +29,14 @@ from rl_agent.algorithms.mlp import MLP, make_optimizer
 from rl_agent.algorithms.q_learning import epsilon_greedy
 from rl_agent.replay_store import ReplayStore
 
-__all__ = ['QApproxConfig', 'QApprox', 'bellman_target', 'build_q_approx', 'make_features', 'hidden_sizes']
+__all__ = ['QApproxConfig', 'QApprox', 'bellman_target', 'build_q_approx', 'make_features']
 
 
 @dataclass
 class QApproxConfig:
     features: str = option('scaled', 'feature map phi(s) the Q network reads', choices=FEATURE_KINDS)
-    hidden: str = option('64,64', 'hidden layer sizes of the Q network, comma-separated; "0": linear in phi(s)')
+    hidden_layers: int = option(2, 'ReLU hidden layers of the Q network; 0: Q is linear in phi(s)', low=0, high=8)
+    hidden_units: int = option(64, 'units in each hidden layer', low=1, high=4096)
     observation_low: str = option('', 'lower corner of the observation box, one number per dimension; '
                                       'empty: the known box of the env')
     observation_high: str = option('', 'upper corner of the observation box; empty: the known box of the env')
@@ -59,24 +60,6 @@ class QApproxConfig:
 
     def __post_init__(self) -> None:
         validate(self)
-        hidden_sizes(self.hidden)
-
-
-def hidden_sizes(text: str) -> list[int]:
-    """Layer sizes from ``hidden``: "64,64" or "64 64"; "0" or "" for none (a linear model).
-
-    :raises ConfigError: for anything but positive integers.
-    """
-    parts = text.replace(',', ' ').split()
-    if parts == ['0']:
-        return []
-    try:
-        sizes = [int(part) for part in parts]
-    except ValueError:
-        sizes = [0]
-    if any(size < 1 for size in sizes):
-        raise ConfigError(f'parameter hidden = {text!r}: must be positive layer sizes like "64,64", or "0"')
-    return sizes
 
 
 def bellman_target(reward: np.ndarray, terminated: np.ndarray, next_q_target: np.ndarray, gamma: float,
@@ -121,7 +104,7 @@ class QApprox:
         self.features = features
         self.num_actions = num_actions
         self.rng = np.random.default_rng(config.seed)
-        sizes = [features.size, *hidden_sizes(config.hidden), num_actions]
+        sizes = [features.size, *[config.hidden_units] * config.hidden_layers, num_actions]
         self.network = MLP(sizes, self.rng)
         self.target = MLP(sizes, self.rng)
         self.target.copy_from(self.network)
