@@ -50,6 +50,7 @@ __all__ = [
     'read_steps',
     'transitions',
     'env_info',
+    'step_rows',
     'STEP_TOPIC',
     'ENV_INFO_TOPIC',
     'COMPRESSIONS',
@@ -597,6 +598,15 @@ def _step_rows(records: np.ndarray, starts: np.ndarray, size: int, what: str) ->
         return np.vstack(parts), sorted(found)
     payload = gather(records, starts + layout.header, 8 * layout.count * layout.width)
     return payload.view('<f8').reshape(-1, layout.width), [layout.columns]
+
+
+def step_rows(data: bytes, what: str = 'step message') -> np.ndarray:
+    """The (N, 6 + K + D) rows of one CDR step message (``Float64MultiArray``), without rclpy.
+
+    :raises BagError: when the bytes are not a step message.
+    """
+    layout = _parse_layout(bytes(data), what)
+    return np.frombuffer(data, dtype='<f8', offset=layout.header).reshape(layout.count, layout.width)
 
 
 def _chunk_steps(chunk: ChunkRef, channels: set[int], start: int | None, end: int | None):

@@ -1,0 +1,156 @@
+"""The player node: a recorded bag published again, with its recorded timing.
+
+It opens the bag with ``msg_bridge.bag.Reader``, advertises each topic with
+the QoS its publishers offered at recording time (so ``/rl/env_info`` is
+latched again), optionally waits for subscribers, and publishes the recorded
+CDR bytes as they fall due (``msg_bridge.bag_play.Playback``: rate, loop,
+start offset, duration, pause). With ``clock`` > 0 it publishes the bag time
+on ``/clock`` for nodes run with ``use_sim_time``. Replaying a recorded env
+session into a learner in ``train`` mode trains it as the live env would.
+``~/pause``, ``~/resume`` and ``~/play_next`` are std_srvs/Trigger services.
+"""
+
+from __future__ import annotations
+
+import time
+
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_srvs.srv import Trigger
+
+from msg_bridge.bag import Reader
+from msg_bridge.bag_metadata import TopicInfo
+from msg_bridge.bag_play import Playback, PlayerConfig, parse_remap
+from msg_bridge.errors import BagError, ConfigError
+from msg_bridge.node_main import run_node
+from msg_bridge.params import declare_config
+from msg_bridge.recorder_node import message_class
+
+__all__ = ['PlayerNode', 'main', 'playback_qos']
+
+TICK = 0.001
+ACK_TIMEOUT = 2.0  # seconds a reliable subscriber gets to confirm the last messages
+NS = 1_000_000_000
+
+
+def playback_qos(topic: TopicInfo, depth: int) -> QoSProfile:
+    """Reliable unless a recorded publisher was best effort; latched if every one was."""
+    offered = topic.offered_qos_profiles
+    best_effort = any(p['reliability'] == 'best_effort' for p in offered)
+    latched = bool(offered) and all(p['durability'] == 'transient_local' for p in offered)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+class PlayerNode(Node):
+    def __init__(self) -> None:
+        super().__init__('player')
+        self.config = declare_config(self, PlayerConfig)
+        config = self.config
+        self.remap = parse_remap(config.remap)
+        self.reader = Reader(config.bag)
+        try:
+            self.reader.open()
+        except BagError as error:
+            raise ConfigError(f'parameter bag: {error}') from None
+        meta = self.reader.metadata()
+        chosen = config.topic_list()
+        self.topics = [t for t in meta.topics if chosen is None or t.name in chosen]
+        self.publishers_by_topic = {}
+        for topic in self.topics:
+            cls = message_class(topic.type)
+            if cls is None:
+                self.get_logger().warning(f'not playing {topic.name}: type {topic.type} is not installed')
+                continue
+            self.publishers_by_topic[topic.name] = self.create_publisher(
+                cls, self.remap.get(topic.name, topic.name), playback_qos(topic, config.qos_depth))
+        self.start = meta.starting_time + int(config.start_offset * NS)
+        self.end = self.start + int(config.duration * NS) if config.duration else None
+        self.playback: Playback | None = None
+        self.finished = False
+        self.reported = False
+        self.clock_publisher = self.create_publisher(Clock, '/clock', 10) if config.clock else None
+        self.create_service(Trigger, '~/pause', self.on_pause)
+        self.create_service(Trigger, '~/resume', self.on_resume)
+        self.create_service(Trigger, '~/play_next', self.on_play_next)
+        self.create_timer(TICK, self.tick)
+        if self.clock_publisher is not None:
+            self.create_timer(1.0 / config.clock, self.publish_clock)
+        self.get_logger().info(f'opened {config.bag}: {meta.message_count} messages on '
+                               f'{len(self.publishers_by_topic)} topics, rate {config.rate}')
+
+    def messages(self):
+        return self.reader.messages(list(self.publishers_by_topic), self.start, self.end)
+
+    def ready(self) -> bool:
+        wanted = self.config.wait_for_subscribers
+        return all(p.get_subscription_count() >= wanted for p in self.publishers_by_topic.values())
+
+    def tick(self) -> None:
+        now = time.monotonic_ns()
+        if self.playback is None:
+            if not self.ready():
+                return
+            self.playback = Playback(self.messages, self.config.rate, self.config.loop, now,
+                                     paused=self.config.start_paused)
+            self.get_logger().info('paused' if self.config.start_paused else 'playing')
+        for message in self.playback.due(now):
+            self.publishers_by_topic[message.topic].publish(message.data)
+        if self.playback.done and not self.reported:
+            self.reported = True
+            for publisher in self.publishers_by_topic.values():
+                publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
+            self.get_logger().info(f'played {self.playback.sent} messages')
+            self.finished = self.config.exit_when_done
+
+    def publish_clock(self) -> None:
+        if self.playback is None:
+            return
+        stamp = self.playback.bag_time(time.monotonic_ns())
+        message = Clock()
+        message.clock.sec, message.clock.nanosec = divmod(stamp, NS)
+        self.clock_publisher.publish(message)
+
+    def _answer(self, response: Trigger.Response, success: bool, message: str) -> Trigger.Response:
+        response.success = success
+        response.message = message
+        return response
+
+    def on_pause(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.playback is None:
+            return self._answer(response, False, 'not started yet (waiting for subscribers)')
+        self.playback.pause(time.monotonic_ns())
+        return self._answer(response, True, f'paused after {self.playback.sent} messages')
+
+    def on_resume(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.playback is None:
+            return self._answer(response, False, 'not started yet (waiting for subscribers)')
+        self.playback.resume(time.monotonic_ns())
+        return self._answer(response, True, f'playing from message {self.playback.sent}')
+
+    def on_play_next(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        if self.playback is None or not self.playback.paused:
+            return self._answer(response, False, 'play_next works while paused')
+        message = self.playback.play_next(time.monotonic_ns())
+        if message is None:
+            return self._answer(response, False, 'no message left')
+        self.publishers_by_topic[message.topic].publish(message.data)
+        return self._answer(response, True, f'sent {message.topic} at {message.log_time}')
+
+    def close(self) -> None:
+        sent = self.playback.sent if self.playback is not None else 0
+        self.get_logger().info(f'stopping after {sent} messages')
+        self.reader.close()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(PlayerNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
