@@ -1,0 +1,165 @@
+"""The ``bag`` command: ``info``, ``record``, ``play`` and ``to-npz``, without the ros2 CLI.
+
+``bag info`` prints the facts ``ros2 bag info`` prints, in its layout.
+``bag record`` and ``bag play`` run the recorder and player nodes with their
+options turned into ROS parameters (anything after ``--ros-args`` is passed
+on). ``bag to-npz`` writes the step topic's columns (the fast path) to an
+.npz file for numpy users.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from msg_bridge.bag import STEP_TOPIC, Reader, read_steps
+from msg_bridge.errors import RlError
+
+__all__ = ['main', 'format_info']
+
+NS = 1_000_000_000
+
+
+def _size(num_bytes: float) -> str:
+    for unit in ('B', 'KiB', 'MiB', 'GiB'):
+        if num_bytes < 1024 or unit == 'GiB':
+            return f'{num_bytes:.1f} {unit}' if unit != 'B' else f'{int(num_bytes)} B'
+        num_bytes /= 1024
+    return ''
+
+
+def _stamp(nanoseconds: int) -> str:
+    seconds, rest = divmod(nanoseconds, NS)
+    return f'{time.strftime("%b %d %Y %H:%M:%S", time.localtime(seconds))}.{rest:09d} ({seconds}.{rest:09d})'
+
+
+def format_info(path: str | Path) -> str:
+    """What ``ros2 bag info`` prints for a bag."""
+    with Reader(path) as reader:
+        meta = reader.metadata()
+        files = [file.path for file in reader.files]
+    label = 'Files:'
+    lines = [f'{label if i == 0 else "":<19}{file.name}' for i, file in enumerate(files)]
+    end = meta.starting_time + meta.duration
+    lines += [
+        f'{"Bag size:":<19}{_size(sum(f.stat().st_size for f in files))}',
+        f'{"Storage id:":<19}{meta.storage_identifier or "mcap"}',
+        f'{"ROS Distro:":<19}{meta.ros_distro or "unknown"}',
+        f'{"Duration:":<19}{meta.duration // NS}.{meta.duration % NS:09d}s',
+        f'{"Start:":<19}{_stamp(meta.starting_time)}',
+        f'{"End:":<19}{_stamp(end)}',
+        f'{"Messages:":<19}{meta.message_count}',
+    ]
+    for i, topic in enumerate(meta.topics):
+        head = 'Topic information: ' if i == 0 else ' ' * 19
+        lines.append(f'{head}Topic: {topic.name} | Type: {topic.type} | Count: {topic.message_count} | '
+                     f'Serialization Format: {topic.serialization_format}')
+    if not meta.topics:
+        lines.append('Topic information: ')
+    lines += [f'{"Service:":<19}0', 'Service information: ']
+    return '\n'.join(lines)
+
+
+def _parameters(values: dict) -> list[str]:
+    arguments = ['--ros-args']
+    for key, value in values.items():
+        if value is None:
+            continue
+        text = str(value).lower() if isinstance(value, bool) else str(value)
+        arguments += ['-p', f'{key}:={text}']
+    return arguments
+
+
+def _record(options: argparse.Namespace, extra: list[str]) -> int:
+    from msg_bridge.recorder_node import main as recorder
+
+    values = {
+        'output': options.output, 'topics': ','.join(options.topics) if options.topics else None,
+        'regex': options.regex, 'compression': options.compression, 'max_bag_size': options.max_bag_size,
+        'max_bag_duration': options.max_bag_duration, 'start_paused': options.start_paused or None,
+    }
+    return recorder([sys.argv[0], *_parameters(values), *extra[1:]])
+
+
+def _play(options: argparse.Namespace, extra: list[str]) -> int:
+    from msg_bridge.player_node import main as player
+
+    values = {
+        'bag': options.bag, 'rate': options.rate, 'loop': options.loop or None,
+        'topics': ','.join(options.topics) if options.topics else None,
+        'remap': ','.join(options.remap) if options.remap else None,
+        'start_offset': options.start_offset, 'duration': options.duration,
+        'start_paused': options.start_paused or None, 'clock': options.clock,
+        'wait_for_subscribers': options.wait_for_subscribers,
+    }
+    return player([sys.argv[0], *_parameters(values), *extra[1:]])
+
+
+def _to_npz(options: argparse.Namespace) -> int:
+    steps = read_steps(options.bag, topic=options.topic)
+    np.savez_compressed(
+        options.output, rows=steps.rows, log_time=steps.log_time, env_index=steps.env_index,
+        episode=steps.episode, step=steps.step, reward=steps.reward, terminated=steps.terminated,
+        truncated=steps.truncated, action=steps.action, observation=steps.observation,
+        columns=np.array(steps.columns),
+    )
+    print(f'{options.output}: {len(steps)} rows from {steps.message_count} messages of {options.topic}')
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='bag', description='rosbag2 MCAP bags of ros2_rl')
+    commands = parser.add_subparsers(dest='command', required=True)
+    info = commands.add_parser('info', help='what ros2 bag info prints')
+    info.add_argument('bag')
+    record = commands.add_parser('record', help='run the recorder node')
+    record.add_argument('topics', nargs='*', help='topic names (default: everything under /rl)')
+    record.add_argument('-o', '--output')
+    record.add_argument('--regex')
+    record.add_argument('--compression', choices=('none', 'zstd', 'lz4'))
+    record.add_argument('--max-bag-size', type=int, help='bytes per file')
+    record.add_argument('--max-bag-duration', type=float, help='seconds per file')
+    record.add_argument('--start-paused', action='store_true')
+    play = commands.add_parser('play', help='run the player node')
+    play.add_argument('bag')
+    play.add_argument('-r', '--rate', type=float)
+    play.add_argument('-l', '--loop', action='store_true')
+    play.add_argument('--topics', nargs='+')
+    play.add_argument('--remap', nargs='+', help='old:=new')
+    play.add_argument('--start-offset', type=float)
+    play.add_argument('--duration', type=float)
+    play.add_argument('--start-paused', action='store_true')
+    play.add_argument('--clock', type=float, help='publish /clock at this many Hz')
+    play.add_argument('--wait-for-subscribers', type=int)
+    npz = commands.add_parser('to-npz', help='step topic columns to an .npz file')
+    npz.add_argument('bag')
+    npz.add_argument('output')
+    npz.add_argument('--topic', default=STEP_TOPIC)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    extra = ['--ros-args', *argv[ros_args + 1:]] if ros_args < len(argv) else ['--ros-args']
+    options = _parser().parse_args(argv[:ros_args])
+    try:
+        if options.command == 'info':
+            print(format_info(options.bag))
+            return 0
+        if options.command == 'to-npz':
+            return _to_npz(options)
+        if options.command == 'record':
+            return _record(options, extra)
+        return _play(options, extra)
+    except RlError as error:
+        print(f'error: {error}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
