@@ -133,6 +133,19 @@ def test_thompson_samples_are_independent_of_an_env_with_the_same_seed():
     assert (result.regret[0] == 0).mean() < 0.2
 
 
+def test_linucb_restored_from_a_policy_file_acts_like_the_saved_one(tmp_path):
+    env = make_env('contextual_bandit', 8)
+    entry = ALGORITHMS['linucb']
+    agent = entry.build(info_of(env), entry.config())
+    play(env, agent, 60, seed=2)
+    save_arrays(tmp_path / 'linucb', agent.state(), agent.metadata())
+    fresh = entry.build(info_of(env), entry.config())
+    restore(fresh, tmp_path / 'linucb', 'linucb')
+    np.testing.assert_allclose(fresh.theta, agent.theta, atol=1e-12)
+    context = env.reset()
+    np.testing.assert_array_equal(fresh.act(context, explore=False), agent.act(context, explore=False))
+
+
 @pytest.mark.slow
 def test_bandit_testbed_ucb1_and_thompson_beat_epsilon_greedy():
     """Sutton and Barto's 10-armed testbed: 2000 runs x 1000 pulls, arm means ~ N(0, 1), unit noise."""

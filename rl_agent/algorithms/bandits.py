@@ -196,7 +196,9 @@ class LinUcb:
     0, LinUCB reduces to a ridge-mean UCB). Each arm keeps A^-1 and b, with
     A = ridge * I + sum x x^T and b = sum r x, and its estimate theta = A^-1 b;
     A^-1 is updated by Sherman-Morrison, so a pull costs O(F^2) per env, not a
-    solve.
+    solve; theta is kept up to date for the pulled arm only. The products are
+    two-operand einsums: for (F, F) this small they beat batched matmul and
+    broadcast sums, and a three-operand einsum, several times over.
     """
 
     algorithm = 'linucb'
@@ -207,6 +209,7 @@ class LinUcb:
         self.a_inverse = np.broadcast_to(np.eye(features) / config.ridge,
                                          (num_envs, num_arms, features, features)).copy()
         self.b = np.zeros((num_envs, num_arms, features))
+        self.theta = np.zeros((num_envs, num_arms, features))
         self.counts = np.zeros((num_envs, num_arms))
         self.rng = _generator(config.seed)
         self.steps = 0
@@ -218,10 +221,9 @@ class LinUcb:
     def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
         """One arm per env: the highest upper confidence bound, or the highest estimate when not exploring."""
         x = self.features(observation)
-        theta = np.einsum('nkfg,nkg->nkf', self.a_inverse, self.b)
-        scores = np.einsum('nkf,nf->nk', theta, x)
+        scores = np.einsum('nkf,nf->nk', self.theta, x)
         if explore:
-            width = np.einsum('nf,nkfg,ng->nk', x, self.a_inverse, x)
+            width = np.einsum('nkf,nf->nk', np.einsum('nkfg,ng->nkf', self.a_inverse, x), x)
             scores = scores + self.config.alpha * np.sqrt(np.maximum(width, 0.0))
         return _greedy(scores, self.rng)
 
@@ -244,8 +246,10 @@ class LinUcb:
         inverse = self.a_inverse[env, arm]
         projected = np.einsum('nfg,ng->nf', inverse, x)
         denominator = 1.0 + np.einsum('nf,nf->n', x, projected)
-        self.a_inverse[env, arm] = inverse - np.einsum('nf,ng->nfg', projected, projected) / denominator[:, None, None]
-        self.b[env, arm] += reward[:, None] * x
+        inverse -= projected[:, :, None] * projected[:, None, :] / denominator[:, None, None]
+        b = self.b[env, arm] + reward[:, None] * x
+        self.a_inverse[env, arm], self.b[env, arm] = inverse, b
+        self.theta[env, arm] = np.einsum('nfg,ng->nf', inverse, b)
         self.counts[env, arm] += 1.0
 
     def state(self) -> dict[str, np.ndarray]:
@@ -255,6 +259,7 @@ class LinUcb:
         self.a_inverse = arrays['a_inverse'].astype(np.float64)
         self.b = arrays['b'].astype(np.float64)
         self.counts = arrays['counts'].astype(np.float64)
+        self.theta = np.einsum('nkfg,nkg->nkf', self.a_inverse, self.b)
 
     def metadata(self) -> dict:
         return {'algorithm': self.algorithm, 'steps': self.steps, 'config': dataclasses.asdict(self.config)}
