@@ -7,7 +7,9 @@ consecutive steps (``msg_bridge.transitions``) and learns from them first; in
 ``eval`` mode it loads ``policy_path`` and acts greedily. The policy is saved
 to ``policy_path`` on shutdown, every ``checkpoint_every`` steps, and when
 ``max_steps`` is reached (the learner then stops answering, or exits with
-``exit_when_done``).
+``exit_when_done``). When the env publishes ground truth (the bandits' expected
+regret per pull on ``/rl/ground_truth``), the learner sums it and logs the
+cumulative regret with each progress line.
 """
 
 from __future__ import annotations
