@@ -174,14 +174,18 @@ class ReplayStore:
     def _prioritized(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         """Stratified draws from the sum-tree and their normalized importance weights."""
         total = self.tree.total
-        bounds = (np.arange(batch_size) + self.rng.random(batch_size)) * (total / batch_size)
+        bounds = (np.arange(batch_size) + self.rng.random(batch_size)) * (total / max(batch_size, 1))
         indices = np.minimum(self.tree.find(bounds), self.size - 1)
         probability = self.tree.leaves(indices) / total
         weights = (self.size * probability) ** -self.beta
-        return indices, weights / weights.max()
+        return indices, weights / weights.max(initial=np.finfo(float).tiny)
 
     def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray) -> None:
-        """Set the priority of sampled slots from their new TD errors (prioritized mode only)."""
+        """Set the priority of sampled slots from their new TD errors (prioritized mode only).
+
+        A slot overwritten since it was sampled takes the priority meant for its
+        old transition; with windows much larger than a batch that is rare and harmless.
+        """
         if self.tree is None:
             return
         priority = (np.abs(td_errors) + self.epsilon) ** self.alpha

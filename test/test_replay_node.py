@@ -2,17 +2,23 @@
 
 from __future__ import annotations
 
+import json
 import re
 
 import numpy as np
 import pytest
+import rclpy
 from launch import wait_until
+from rclpy.experimental import EventsExecutor
+from std_srvs.srv import Trigger
+from test_replay_store import numbered
 
 from msg_bridge.codec import ActionBatch, step_array
 from msg_bridge.transitions import TransitionBuilder
 from rl_agent.algorithms.planning import greedy
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
 from rl_agent.policy_file import load_arrays
+from rl_agent.replay_node import ReplayClient
 from rl_agent.replay_store import ReplayStore
 from rl_env_sim.envs import make_env
 from rl_env_sim.envs.hallway import RIGHT
@@ -119,3 +125,45 @@ def test_replay_node_refuses_a_bad_parameter_in_one_line(launch):
     node.process.wait(timeout=20)
     assert node.process.returncode == 2
     assert 'capacity' in node.output() and 'Traceback' not in node.output()
+
+
+def spin_until(executor, condition, timeout: float, what: str) -> None:
+    wait_until(lambda: executor.spin_once(timeout_sec=0.05) or condition(), timeout, what, poll=0.0)
+
+
+def test_replay_node_serves_stored_transitions_to_the_client_that_asked(launch, ros_env, tmp_path, monkeypatch):
+    path = tmp_path / 'replay.npz'
+    stored = ReplayStore(50, 4)
+    stored.add(numbered(0, 50))
+    stored.save(path)
+    launch('replay_buffer', {'capacity': 50, 'persist_path': str(path)}).wait_for('loaded 50 transitions', 30)
+    for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE', 'RMW_IMPLEMENTATION'):
+        monkeypatch.setenv(name, ros_env[name])
+    rclpy.init()
+    try:
+        node = rclpy.create_node('replay_test_client')
+        executor = EventsExecutor()
+        executor.add_node(node)
+        big, small = [], []
+        clients = ReplayClient(node, big.append, batch_size=64), ReplayClient(node, small.append, batch_size=8)
+        spin_until(executor, lambda: all(client.connected for client in clients), 20, 'the replay node')
+        clients[0].request(3)
+        clients[1].request(1)
+        spin_until(executor, lambda: len(big) == 3 and len(small) == 1, 10, 'four replies')
+        assert [len(batch) for batch in big] == [64, 64, 64] and len(small[0]) == 8
+        for batch in big + small:  # every row is one stored transition, whole
+            serial = batch.reward
+            assert ((serial >= 0) & (serial < 50) & (serial == np.floor(serial))).all()
+            np.testing.assert_array_equal(batch.observation, np.repeat(serial[:, None], 4, axis=1))
+            np.testing.assert_array_equal(batch.next_observation, batch.observation + 0.5)
+            np.testing.assert_array_equal(batch.terminated, serial % 5 == 0)
+            np.testing.assert_array_equal(batch.truncated, serial % 7 == 0)
+        stats_client = node.create_client(Trigger, '/replay_buffer/stats')
+        spin_until(executor, stats_client.service_is_ready, 20, 'the stats service')
+        future = stats_client.call_async(Trigger.Request())
+        spin_until(executor, future.done, 10, 'the stats reply')
+        stats = json.loads(future.result().message)
+        assert stats['size'] == 50 and stats['samples'] == 3 * 64 + 8 and stats['requests'] == 4
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
