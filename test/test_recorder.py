@@ -1,0 +1,134 @@
+"""The recorder node over real DDS: a training run into a bag, signals, services, and lost-step counting."""
+
+from __future__ import annotations
+
+import signal
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from launch import wait_until
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from std_srvs.srv import Trigger
+
+from msg_bridge.bag import BagWarning, Reader, env_info, read_steps, transitions
+from msg_bridge.bag_cli import format_info
+from msg_bridge.bag_record import StepGaps
+from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
+
+
+@contextmanager
+def ros_node(ros_env: dict[str, str], monkeypatch):
+    """A node in this test process on the test's own domain, for service calls and subscriptions."""
+    for key in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'RMW_IMPLEMENTATION'):
+        monkeypatch.setenv(key, ros_env[key])
+    context = Context()
+    rclpy.init(context=context, domain_id=int(ros_env['ROS_DOMAIN_ID']))
+    node = rclpy.create_node('bag_test', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def trigger(node, executor, service: str, timeout: float = 15.0) -> Trigger.Response:
+    client = node.create_client(Trigger, service)
+    assert client.wait_for_service(timeout_sec=timeout), f'no service {service}'
+    future = client.call_async(Trigger.Request())
+    executor.spin_until_future_complete(future, timeout_sec=timeout)
+    assert future.done(), f'{service} did not answer'
+    return future.result()
+
+
+def bag_size(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.glob('*.mcap'))
+
+
+def test_recorder_step_gaps_count_lost_rows_not_repeats():
+    gaps = StepGaps()
+    row = lambda env, episode, step: [env, episode, step, 0, 0, 0, 0, 0]  # noqa: E731
+    assert gaps.add(np.array([row(0, 0, 0), row(1, 3, 7)], float)) == 0  # first sight sets the start
+    assert gaps.add(np.array([row(0, 0, 1), row(1, 3, 8)], float)) == 0
+    assert gaps.add(np.array([row(0, 0, 1), row(1, 3, 8)], float)) == 0  # a resend
+    assert gaps.add(np.array([row(0, 0, 4), row(1, 4, 0)], float)) == 2  # steps 2 and 3 of env 0
+    assert gaps.add(np.array([row(0, 1, 2)], float)) == 2  # steps 0 and 1 of episode 1
+    assert gaps.dropped == 4
+
+
+@pytest.mark.slow
+def test_recorder_records_a_training_run_without_drops_and_closes_on_sigterm(launch, tmp_path):
+    path = tmp_path / 'run'
+    recorder = launch('recorder', {'output': str(path)})
+    launch('env_sim', {'env': 'hallway', 'num_envs': 8, 'seed': 1})
+    recorder.wait_for('subscribed to /rl/env_info', timeout=30)
+    recorder.wait_for('subscribed to /rl/step', timeout=30)
+    learner = launch('learner', {'max_steps': 4_000, 'exit_when_done': True})
+    learner.process.wait(timeout=60)
+    wait_until(lambda: 'subscribed to /rl/action' in recorder.output(), 10, 'the action topic')
+    recorder.process.send_signal(signal.SIGTERM)
+    recorder.process.wait(timeout=10)
+    assert recorder.process.returncode == 0
+    assert ' 0 dropped step rows' in recorder.output()
+    with Reader(path) as reader:
+        topics = reader.topics
+    assert topics[ENV_INFO_TOPIC].offered_qos_profiles[0]['durability'] == 'transient_local'
+    assert topics[STEP_TOPIC].offered_qos_profiles[0]['reliability'] == 'reliable'
+    info = env_info(path)
+    assert (info.env, info.num_envs) == ('hallway', 8)
+    data = transitions(path)
+    assert len(data) >= 4_000 - 8
+    assert set(np.unique(data.env_index)) == set(range(8))
+    assert 'Topic: /rl/step | Type: std_msgs/msg/Float64MultiArray' in format_info(path)
+
+
+@pytest.mark.slow
+def test_recorder_sigkill_mid_run_leaves_a_bag_readable_to_the_cut(launch, tmp_path):
+    path = tmp_path / 'run'
+    recorder = launch('recorder', {'output': str(path), 'flush_period': 0.2, 'chunk_size': 4096})
+    launch('env_sim', {'env': 'hallway', 'num_envs': 4})
+    recorder.wait_for('subscribed to /rl/step', timeout=30)
+    launch('learner', {})
+    wait_until(lambda: bag_size(path) > 30_000, 60, 'the bag to grow past 30 kB')
+    recorder.process.kill()
+    recorder.process.wait(timeout=5)
+    files = {f.name: f.read_bytes() for f in path.iterdir()}
+    assert 'metadata.yaml' not in files
+    with pytest.warns(BagWarning) as caught:
+        steps = read_steps(path)  # validates every row
+    assert any('no metadata.yaml' in str(w.message) for w in caught)
+    assert len(steps) > 500
+    assert len(transitions(path)) > 400
+    assert {f.name: f.read_bytes() for f in path.iterdir()} == files  # reading wrote nothing
+
+
+@pytest.mark.slow
+def test_recorder_starts_paused_and_obeys_resume_split_pause(launch, tmp_path, ros_env, monkeypatch):
+    path = tmp_path / 'run'
+    recorder = launch('recorder', {'output': str(path), 'start_paused': True, 'regex': "''",
+                                   'topics': STEP_TOPIC})
+    launch('env_sim', {'env': 'hallway', 'num_envs': 2})
+    recorder.wait_for('subscribed to /rl/step', timeout=30)
+    learner = launch('learner', {'log_every': 20})
+    learner.wait_for(r'episodes=\d+', timeout=30)
+    with ros_node(ros_env, monkeypatch) as (node, executor):
+        assert trigger(node, executor, '/recorder/resume').success
+        wait_until(lambda: recorder.output().count('recording from') == 1, 10, 'resume')
+        first = recorder.output()
+        assert trigger(node, executor, '/recorder/split').message.endswith('run_1.mcap')
+        learner.wait_for(r'episodes=[1-9]\d{2,}', timeout=30)
+        assert trigger(node, executor, '/recorder/pause').success
+    assert 'recording from 0 messages' in first
+    recorder.interrupt(timeout=5)
+    with Reader(path) as reader:
+        meta = reader.metadata()
+    assert [f.path for f in meta.files] == ['run_0.mcap', 'run_1.mcap']
+    assert [t.name for t in meta.topics] == [STEP_TOPIC]
+    steps = read_steps(path)
+    assert steps.episode.min() > 0  # the first episodes went by while paused
