@@ -196,5 +196,6 @@ def test_closed_loop_thompson_regret_grows_sublinearly_and_the_best_arm_dominate
     assert regret[-1] < 0.15 * uniform
     arrays, metadata = load_arrays(tmp_path / 'thompson')
     share = arrays['counts'][:, 4] / arrays['counts'].sum(axis=1)
+    print(f'share of pulls on the best arm: min {share.min():.3f}, mean {share.mean():.3f}')
     assert metadata['posterior'] == 'beta'
     assert (share > 0.6).all(), share
