@@ -1,0 +1,114 @@
+"""The player: its schedule in-process, and over real DDS record -> play -> record and paused stepping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from launch import wait_until
+from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray, String
+from test_bag import INFO, step_rows
+from test_recorder import ros_node, trigger
+
+from msg_bridge.bag import BagMessage, Reader, Writer
+from msg_bridge.bag_metadata import qos_profile
+from msg_bridge.bag_play import Playback
+from msg_bridge.bag_schema import encode_float64_multiarray
+from msg_bridge.codec import encode_env_info, step_columns_label
+from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
+
+MS = 1_000_000
+START = 1_700_000_000 * 1_000 * MS
+
+
+def messages(times: list[int]) -> list[BagMessage]:
+    return [BagMessage('/t', 'std_msgs/msg/String', t, t, bytes([i])) for i, t in enumerate(times)]
+
+
+def test_player_schedule_scales_pauses_steps_and_loops():
+    recorded = messages([0, 100 * MS, 300 * MS])
+    playback = Playback(lambda: iter(recorded), rate=2.0, loop=False, now=1_000 * MS)
+    assert [m.data for m in playback.due(1_000 * MS)] == [b'\x00']
+    assert playback.due(1_049 * MS) == [] and len(playback.due(1_050 * MS)) == 1
+    playback.pause(1_060 * MS)
+    assert playback.due(5_000 * MS) == []
+    assert playback.bag_time(5_000 * MS) == 120 * MS
+    assert playback.play_next(5_000 * MS).data == b'\x02'
+    assert playback.done
+    looping = Playback(lambda: iter(recorded), rate=1.0, loop=True, now=0, paused=True)
+    assert looping.due(10**12) == []
+    looping.resume(10 * MS)
+    assert [m.data for m in looping.due(310 * MS)] == [b'\x00', b'\x01', b'\x02', b'\x00']
+    assert looping.loops == 1 and not looping.done
+
+
+def write_session(path, count: int, spacing_ms: int) -> None:
+    label = step_columns_label(1, 1)
+    with Writer(path) as writer:
+        writer.add_topic(ENV_INFO_TOPIC, 'std_msgs/msg/String', [qos_profile(depth=1, durability='transient_local')])
+        writer.add_topic(STEP_TOPIC, 'std_msgs/msg/Float64MultiArray', [qos_profile(depth=100)])
+        writer.write(ENV_INFO_TOPIC, serialize_message(encode_env_info(INFO)), START)
+        for number, rows in enumerate(step_rows(count)):
+            writer.write(STEP_TOPIC, encode_float64_multiarray(rows, label), START + (number + 1) * spacing_ms * MS)
+
+
+def content(message: BagMessage):
+    """What a message says: the text of env_info, the bytes of a step (which ends 8-aligned, unpadded)."""
+    if message.topic == ENV_INFO_TOPIC:
+        return deserialize_message(message.data, String).data
+    return message.data
+
+
+def relative_times(messages: list[BagMessage]) -> np.ndarray:
+    times = np.array([m.log_time for m in messages], dtype=np.int64)
+    return (times - times[0]) / 1e9
+
+
+@pytest.mark.slow
+def test_player_record_play_record_gives_the_same_messages_at_scaled_times(launch, tmp_path):
+    original, again = tmp_path / 'original', tmp_path / 'again'
+    write_session(original, 150, 20)  # 3 s of steps
+    recorder = launch('recorder', {'output': str(again)})
+    player = launch('player', {'bag': str(original), 'rate': 2.0, 'wait_for_subscribers': 1})
+    player.process.wait(timeout=60)
+    assert player.process.returncode == 0 and 'played 151 messages' in player.output()
+    recorder.interrupt(timeout=5)
+    with Reader(original) as reader:
+        before = list(reader.messages())
+    with Reader(again) as reader:
+        after = list(reader.messages())
+    # DDS pads a sample to 4 bytes, so env_info is compared by its text.
+    assert [(m.topic, content(m)) for m in after] == [(m.topic, content(m)) for m in before]
+    # Steps only: env_info is latched, so its receive time is when the recorder joined.
+    drift = np.abs(relative_times(before[1:]) / 2.0 - relative_times(after[1:]))
+    assert drift.max() < 0.15, drift.max()
+    assert relative_times(after[1:])[-1] == pytest.approx(1.49, abs=0.15)
+
+
+@pytest.mark.slow
+def test_player_paused_steps_one_message_remaps_and_publishes_clock(launch, tmp_path, ros_env, monkeypatch):
+    path = tmp_path / 'session'
+    write_session(path, 5, 200)
+    received, clock = [], []
+    with ros_node(ros_env, monkeypatch) as (node, executor):
+        node.create_subscription(Float64MultiArray, '/replay/step', received.append, 10)
+        node.create_subscription(Clock, '/clock', clock.append, 10)
+        launch('player', {'bag': str(path), 'start_paused': True, 'clock': 50.0, 'topics': STEP_TOPIC,
+                          'remap': f'{STEP_TOPIC}:=/replay/step', 'wait_for_subscribers': 1})
+
+        def spin_until(condition, what: str) -> None:
+            def spun() -> bool:
+                executor.spin_once(timeout_sec=0.02)
+                return condition()
+            wait_until(spun, 30, what)
+
+        spin_until(lambda: len(clock) > 0, '/clock')
+        stamp = clock[-1].clock.sec * 10**9 + clock[-1].clock.nanosec
+        assert stamp == START + 200 * MS  # paused at the first step's recorded time
+        assert trigger(node, executor, '/player/play_next').success
+        spin_until(lambda: len(received) == 1, 'one step on /replay/step')
+        assert received[0].data[2] == 0.0  # step 0 of the recorded episode
+        assert trigger(node, executor, '/player/resume').success
+        spin_until(lambda: len(received) == 5, 'the other four steps')
+    assert [m.data[2] for m in received] == [0.0, 1.0, 2.0, 3.0, 4.0]
