@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -30,3 +31,44 @@ def launch(tmp_path, ros_env):
     yield start
     for process in started:
         process.stop()
+
+
+class Probe:
+    """An rclpy node inside the test process, on the test's own domain: it watches and pokes real nodes."""
+
+    def __init__(self, node, executor) -> None:
+        self.node = node
+        self.executor = executor
+
+    def spin_until(self, condition, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'timed out after {timeout} s waiting for {what}')
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def call(self, service_type, name: str, request, timeout: float = 10.0):
+        client = self.node.create_client(service_type, name)
+        self.spin_until(client.service_is_ready, timeout, f'service {name}')
+        future = client.call_async(request)
+        self.spin_until(future.done, timeout, f'a reply from {name}')
+        return future.result()
+
+
+@pytest.fixture
+def probe(ros_env, monkeypatch):
+    """A test-process rclpy node on the same isolated domain as ``launch``'s nodes."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    for key in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE', 'RMW_IMPLEMENTATION'):
+        monkeypatch.setenv(key, ros_env[key])
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('test_probe', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    yield Probe(node, executor)
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown(context=context)
