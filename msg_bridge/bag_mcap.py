@@ -46,9 +46,21 @@ class BagWarning(UserWarning):
 
 
 def gather(buffer: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
-    """The ``width`` bytes at each start offset, as an (N, width) uint8 array."""
-    if width == 0 or not len(starts):
-        return np.empty((len(starts), width), dtype=np.uint8)
+    """The ``width`` bytes at each start offset, as an (N, width) uint8 array (read-only).
+
+    Records of one size written back to back (the usual chunk of step messages)
+    are evenly spaced: then this is a strided view, no copy.
+    """
+    count = len(starts)
+    if width == 0 or not count:
+        return np.empty((count, width), dtype=np.uint8)
+    if count > 1:
+        spacing = int(starts[1] - starts[0])
+        even = spacing > 0 and int(starts[-1] - starts[0]) == spacing * (count - 1)
+        if even and bool(np.all(np.diff(starts) == spacing)) and int(starts[-1]) + width <= len(buffer):
+            return np.lib.stride_tricks.as_strided(
+                buffer[int(starts[0]):], shape=(count, width), strides=(spacing, 1), writeable=False
+            )
     return buffer[starts[:, None] + np.arange(width)]
 
 
