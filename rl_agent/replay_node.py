@@ -26,15 +26,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from msg_bridge.codec import (
     BatchRequest,
-    EnvInfo,
     ReplayBatch,
+    StepBatch,
     decode_batch_request,
-    decode_env_info,
     decode_replay_batch,
     decode_step,
     encode_batch_request,
@@ -44,14 +43,7 @@ from msg_bridge.config import option, validate
 from msg_bridge.errors import InvalidMessage
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
-from msg_bridge.topics import (
-    ENV_INFO_TOPIC,
-    REPLAY_BATCH_TOPIC,
-    REPLAY_REQUEST_TOPIC,
-    STEP_TOPIC,
-    latched_qos,
-    stream_qos,
-)
+from msg_bridge.topics import REPLAY_BATCH_TOPIC, REPLAY_REQUEST_TOPIC, STEP_TOPIC, stream_qos
 from msg_bridge.transitions import TransitionBuilder, Transitions
 from rl_agent.replay_store import ReplayStore, stored_sizes
 
@@ -80,7 +72,7 @@ class ReplayNode(Node):
         self.config = declare_config(self, ReplayConfig)
         self.store: ReplayStore | None = None
         self.builder: TransitionBuilder | None = None
-        self.info: EnvInfo | None = None
+        self.refused = False  # steps of other widths than the loaded file's
         self.invalid_messages = 0
         self.requests = 0
         self.saved_adds = 0
@@ -89,7 +81,6 @@ class ReplayNode(Node):
             self.load()
         depth = self.config.qos_depth
         self.batch_publisher = self.create_publisher(Float64MultiArray, REPLAY_BATCH_TOPIC, stream_qos(depth))
-        self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos())
         self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth))
         self.create_subscription(Float64MultiArray, REPLAY_REQUEST_TOPIC, self.on_request, stream_qos(depth))
         self.create_service(Trigger, '~/stats', self.on_stats)
@@ -97,7 +88,7 @@ class ReplayNode(Node):
 
     def describe(self) -> str:
         if self.store is None:
-            return f'capacity {self.config.capacity}, waiting for {ENV_INFO_TOPIC}'
+            return f'capacity {self.config.capacity}, waiting for {STEP_TOPIC}'
         stats = ' '.join(f'{name}={value}' for name, value in self.store.stats().items())
         return f'capacity {self.config.capacity}, {stats}'
 
@@ -112,30 +103,35 @@ class ReplayNode(Node):
         self.saved_adds = self.store.adds
         self.get_logger().info(f'loaded {len(self.store)} transitions from {self.path}')
 
-    def on_env_info(self, msg: String) -> None:
-        info = decode_env_info(msg)
-        if self.info is not None:
-            return
-        self.info = info
-        self.builder = TransitionBuilder(info.action_size)
+    def start(self, batch: StepBatch) -> bool:
+        """Set up for the widths of the first step message; False for widths the loaded file cannot hold.
+
+        The widths come from the step layout itself rather than from the latched
+        env description, so storing starts with the first step that arrives.
+        """
+        observation_size, action_size = batch.observation.shape[1], batch.action.shape[1]
         if self.store is None:
-            self.store = self.new_store(info.observation_size, info.action_size)
-        elif (self.store.observation_size, self.store.action_size) != (info.observation_size, info.action_size):
+            self.store = self.new_store(observation_size, action_size)
+        elif (self.store.observation_size, self.store.action_size) != (observation_size, action_size):
             self.get_logger().error(
                 f'{self.path} holds obs[{self.store.observation_size}] action[{self.store.action_size}], '
-                f'env {info.env} has obs[{info.observation_size}] action[{info.action_size}]: steps ignored'
+                f'{STEP_TOPIC} has obs[{observation_size}] action[{action_size}]: steps ignored'
             )
-            self.builder = None
-            return
-        self.get_logger().info(f'storing transitions of {info.env} x{info.num_envs}')
+            self.refused = True
+            return False
+        self.builder = TransitionBuilder(action_size)
+        self.get_logger().info(f'storing transitions with obs[{observation_size}] action[{action_size}]')
+        return True
 
     def on_step(self, msg: Float64MultiArray) -> None:
-        if self.builder is None:
+        if self.refused:
             return
         try:
-            batch = decode_step(msg, num_envs=self.info.num_envs, num_actions=self.info.num_actions)
+            batch = decode_step(msg)
         except InvalidMessage as error:
             self.warn_invalid(error)
+            return
+        if self.builder is None and not self.start(batch):
             return
         transitions, _ = self.builder.add(batch.rows)
         self.store.add(transitions)

@@ -64,9 +64,10 @@ def test_replay_in_process_reaches_the_hallway_optimum_in_fewer_steps():
 
 
 def train(launch, tmp_path, name: str, replay: bool) -> tuple[np.ndarray, str]:
-    if replay:
-        launch('replay_buffer', {'capacity': 1000, 'seed': SEED}).wait_for('ready', timeout=30)
+    replay_node = launch('replay_buffer', {'capacity': 1000, 'seed': SEED}) if replay else None
     env_node = launch('env_sim', {'env': 'hallway', 'num_envs': NUM_ENVS, 'seed': SEED, 'resend_period': 0.2})
+    if replay_node is not None:  # the replay node sees the first step before learning starts
+        replay_node.wait_for('storing transitions', timeout=30)
     learner = launch('learner', {
         'policy_path': str(tmp_path / name), 'max_steps': BUDGET, 'gamma': GAMMA, 'seed': SEED,
         'replay': replay, 'replay_updates': 4, 'replay_batch_size': 32,
