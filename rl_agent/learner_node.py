@@ -27,7 +27,7 @@ from msg_bridge.errors import ConfigError, InvalidMessage
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
 from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, GROUND_TRUTH_TOPIC, STEP_TOPIC, latched_qos, stream_qos
-from msg_bridge.transitions import TransitionBuilder
+from msg_bridge.transitions import TransitionBuilder, Transitions
 from rl_agent.algorithms import ALGORITHMS, algorithm_entry
 from rl_agent.episode_stats import EpisodeStats
 from rl_agent.policy_file import restore, save_arrays
@@ -125,8 +125,17 @@ class LearnerNode(Node):
             self.replay.request(self.config.replay_updates)
         self.account(transitions, new, batch)
 
-    def on_replay_batch(self, transitions) -> None:
+    def on_replay_batch(self, transitions: Transitions) -> None:
+        """Learn from a replayed mini-batch without counting it as env steps.
+
+        An agent with its own store (q_approx) takes one ``gradient_step`` on it,
+        so the batch is not stored twice; a tabular one runs its TD ``update``.
+        """
         if not self.training:
+            return
+        gradient_step = getattr(self.agent, 'gradient_step', None)
+        if gradient_step is not None:
+            gradient_step(transitions)
             return
         steps = getattr(self.agent, 'steps', None)
         self.agent.update(transitions)
