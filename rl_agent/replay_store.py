@@ -2,10 +2,14 @@
 
 Learning from a random mini-batch of past moves, instead of only the move just
 made, breaks the correlation between consecutive updates and reuses each real
-step many times. The store is a columnar ring buffer: one preallocated numpy
-array per ``Transitions`` column, a write position that wraps, so adding a
-batch costs at most two slice copies per column whatever the capacity, and
-the oldest transitions fall out once the window is full.
+step many times. The store is a ring buffer preallocated at its capacity,
+with a write position that wraps, so adding a batch costs at most two slice
+copies per column whatever the capacity, and the oldest transitions fall out
+once the window is full. Each ``Transitions`` column is a writable numpy view
+(``store.columns``) of one packed record array: the bytes are exactly those of
+the columns, and a random mini-batch reads one record per row rather than
+eight scattered arrays, which measured 1.7x faster sampling at capacity
+1,000,000 than separate column arrays (bench/replay.py).
 
 Sampling is uniform by default, from a seeded ``numpy.random.Generator``
 (DESIGN rule 8). With ``prioritized=True`` it draws in proportion to
