@@ -522,6 +522,28 @@ def _actions(data: Transitions) -> np.ndarray:
     return data.action[:, 0].astype(np.int64)
 
 
+@dataclass(frozen=True)
+class _Inputs:
+    """The observations and next observations of a data set as indices into their distinct rows.
+
+    The next observation of one move is the observation of the next, so a
+    data set holds about half as many distinct states as it has rows (and a
+    tabular one only its state count): every iteration evaluates Q once, on
+    the distinct rows, and indexes.
+    """
+
+    unique: np.ndarray
+    here: np.ndarray
+    there: np.ndarray
+
+    @classmethod
+    def of(cls, data: Transitions) -> _Inputs:
+        unique, inverse = np.unique(np.vstack([data.observation, data.next_observation]), axis=0,
+                                    return_inverse=True)
+        inverse = inverse.reshape(-1)
+        return cls(unique, inverse[: len(data)], inverse[len(data):])
+
+
 def fitted_q_iteration(data: Transitions, config: FittedQConfig, num_actions: int, num_states: int | None = None,
                        progress: Callable[[IterationRecord], None] | None = None) -> FitResult:
     """Fit Q on the training episodes, validating on the held-out ones every iteration.
@@ -534,31 +556,30 @@ def fitted_q_iteration(data: Transitions, config: FittedQConfig, num_actions: in
     :param progress: called with each iteration's record (a progress bar).
     """
     holdout = split_by_episode(data, config.holdout, config.seed)
-    train, valid = data.select(~holdout), data.select(holdout)
-    train_actions, valid_actions = _actions(train), _actions(valid)
-    regressor = make_regressor(config, train.observation, train_actions, num_actions, num_states)
-    both_next = np.vstack([train.next_observation, valid.next_observation])
-    both_reward = np.concatenate([train.reward, valid.reward])
-    continuing = ~np.concatenate([train.terminated, valid.terminated])
-    split = len(train)
+    ordered = Transitions.concatenate([data.select(~holdout), data.select(holdout)])  # training rows first
+    split = int(np.count_nonzero(~holdout))
+    inputs, actions = _Inputs.of(ordered), _actions(ordered)
+    regressor = make_regressor(config, ordered.observation[:split], actions[:split], num_actions, num_states)
+    continuing = ~ordered.terminated
+    values = np.zeros((len(inputs.unique), num_actions))  # Q_0 = 0 at every distinct state
     q, previous = None, np.zeros(split)
     history: list[IterationRecord] = []
     best, best_loss, stopped = None, math.inf, 'iterations'
     for iteration in range(1, config.iterations + 1):
         started = time.perf_counter()
-        next_values = row_max(q.values(both_next)) if q is not None else np.zeros(len(both_next))
-        target = both_reward + config.gamma * np.where(continuing, next_values, 0.0)
+        target = ordered.reward + config.gamma * np.where(continuing, row_max(values)[inputs.there], 0.0)
         q = regressor.fit(target[:split])
-        fitted = q.values(train.observation)[np.arange(split), train_actions]
-        valid_fitted = q.values(valid.observation)[np.arange(len(valid)), valid_actions] if len(valid) else fitted[:0]
-        change = float(np.max(np.abs(fitted - previous))) if split else 0.0
-        previous = fitted
-        record = IterationRecord(iteration, _mse(target[:split] - fitted), _mse(target[split:] - valid_fitted),
-                                 change, time.perf_counter() - started)
+        values = q.values(inputs.unique)
+        fitted = values[inputs.here, actions]
+        error = target - fitted
+        change = float(np.max(np.abs(fitted[:split] - previous))) if split else 0.0
+        previous = fitted[:split]
+        record = IterationRecord(iteration, _mse(error[:split]), _mse(error[split:]), change,
+                                 time.perf_counter() - started)
         history.append(record)
         if progress is not None:
             progress(record)
-        score = record.holdout_loss if len(valid) else record.train_loss
+        score = record.holdout_loss if split < len(ordered) else record.train_loss
         if score < best_loss:
             best, best_loss = (q, iteration), score
         if change < config.tolerance:
@@ -579,18 +600,19 @@ def fitted_q_evaluation(data: Transitions, policy: Callable[[np.ndarray], np.nda
     own action, Q_k(s, a) <- r + gamma * Q_{k-1}(s', pi(s')); the estimate is
     the mean of Q(s0, pi(s0)) over the episodes' first recorded states.
     """
-    actions = _actions(data)
+    inputs, actions = _Inputs.of(data), _actions(data)
     regressor = make_regressor(config, data.observation, actions, num_actions, num_states)
-    next_actions = policy(data.next_observation)
-    rows = np.arange(len(data))
+    chosen = np.asarray(policy(inputs.unique), dtype=np.int64)[inputs.there]
     continuing = ~data.terminated
-    q, previous, done = None, np.zeros(len(data)), 0
+    values = np.zeros((len(inputs.unique), num_actions))
+    q, previous, done, error = None, np.zeros(len(data)), 0, np.zeros(len(data))
     for iteration in range(1, config.iterations + 1):
         done = iteration
-        next_values = q.values(data.next_observation)[rows, next_actions] if q is not None else np.zeros(len(data))
-        target = data.reward + config.gamma * np.where(continuing, next_values, 0.0)
+        target = data.reward + config.gamma * np.where(continuing, values[inputs.there, chosen], 0.0)
         q = regressor.fit(target)
-        fitted = q.values(data.observation)[rows, actions]
+        values = q.values(inputs.unique)
+        fitted = values[inputs.here, actions]
+        error = target - fitted
         change = float(np.max(np.abs(fitted - previous)))
         previous = fitted
         if change < config.tolerance:
@@ -598,7 +620,7 @@ def fitted_q_evaluation(data: Transitions, policy: Callable[[np.ndarray], np.nda
     starts = episode_starts(data)
     start_values = q.values(starts)[np.arange(len(starts)), policy(starts)]
     return {'fqe/start_value': float(start_values.mean()), 'fqe/episodes': float(len(starts)),
-            'fqe/iterations': float(done), 'fqe/bellman_loss': _mse(target - fitted)}
+            'fqe/iterations': float(done), 'fqe/bellman_loss': _mse(error)}
 
 
 # Gathering data and Monte-Carlo evaluation in-process (the sim env, no ROS)
