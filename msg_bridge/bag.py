@@ -668,8 +668,9 @@ def _assemble(bag: Reader, topic: str, parts, times, labels: set[str], messages:
     (columns,) = labels
     action_size = int(_STEP_LABEL.match(columns).group(1))
     rows, log_time = np.vstack(parts), np.concatenate(times)
-    order = np.argsort(log_time, kind='stable')
-    rows, log_time = rows[order], log_time[order]
+    if len(log_time) > 1 and (np.diff(log_time) < 0).any():  # chunks overlap in time: merge them
+        order = np.argsort(log_time, kind='stable')
+        rows, log_time = rows[order], log_time[order]
     if validate:
         _validate(rows, action_size, f'{bag.path}: {topic}')
     return StepArrays(rows, log_time, action_size, messages, columns)
