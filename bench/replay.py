@@ -5,7 +5,8 @@ and one action column: transitions/s added in batches of 1024 (goal >= 5M/s),
 transitions/s sampled in batches of 256 (goal >= 2M/s), the same for the
 prioritized mode (sample plus priority update), and memory at capacity, both
 as the bytes of the store's arrays and as the growth of the process's resident
-set after filling it, against the raw bytes of the columns (goal <= 1.2x).
+set after filling it, against the raw bytes of the columns (goal <= 1.2x),
+and the seconds to write the full window to its ``.npz`` and read it back.
 
 Over ROS, a ``replay_buffer`` process is started on a replay file of 100,000
 transitions and this process asks it for mini-batches of 256 through
@@ -83,8 +84,17 @@ def in_process(capacity: int) -> dict:
         drawn = prioritized.sample_batch(SAMPLE_BATCH)
         prioritized.update_priorities(drawn.indices, td_errors)
 
+    with tempfile.TemporaryDirectory() as directory:
+        path = Path(directory) / 'replay.npz'
+        start = time.perf_counter()
+        store.save(path)
+        saved = time.perf_counter() - start
+        start = time.perf_counter()
+        ReplayStore(capacity, OBSERVATION_SIZE, ACTION_SIZE).load(path)
+        loaded = time.perf_counter() - start
     return {
         'capacity': capacity, 'observation_size': OBSERVATION_SIZE, 'action_size': ACTION_SIZE,
+        'save_seconds': round(saved, 3), 'load_seconds': round(loaded, 3),
         'add_transitions_per_s': round(added), 'add_batch': ADD_BATCH,
         'sample_transitions_per_s': round(sampled), 'sample_batch': SAMPLE_BATCH,
         'prioritized_add_transitions_per_s': round(rate(lambda: prioritized.add(batch), 200, ADD_BATCH)),
@@ -168,7 +178,8 @@ def main() -> int:
           f"{local['prioritized_sample_and_update_transitions_per_s'] / 1e6:.2f}M/s", flush=True)
     print(f"memory: arrays {local['store_over_raw']}x, resident growth {local['resident_over_raw']}x of "
           f"{local['raw_column_bytes'] / 1e6:.0f} MB raw columns (prioritized arrays "
-          f"{local['prioritized_store_over_raw']}x)", flush=True)
+          f"{local['prioritized_store_over_raw']}x); persist {local['save_seconds']:.2f} s, "
+          f"reload {local['load_seconds']:.2f} s", flush=True)
     with tempfile.TemporaryDirectory() as directory:
         remote = over_ros(100_000, options.seconds, Path(directory))
     for key in ('in_flight_1', 'in_flight_16'):

@@ -196,11 +196,16 @@ class ReplayStore:
         self.tree.update(np.asarray(indices), priority)
         self.max_priority = max(self.max_priority, float(priority.max(initial=0.0)))
 
+    def _oldest_first(self, array: np.ndarray) -> np.ndarray:
+        """The filled part of a per-slot array, from the oldest slot on (two slice copies)."""
+        if self.size < self.capacity:
+            return array[:self.size]
+        return np.concatenate([array[self.position:], array[:self.position]])
+
     def contents(self) -> Transitions:
         """Every stored transition, oldest first."""
-        order = (self.position + np.arange(self.size)) % self.capacity if self.size == self.capacity \
-            else np.arange(self.size)
-        return self.gather(order)
+        records = self._oldest_first(self.records)
+        return Transitions(*(np.ascontiguousarray(records[name]) for name in COLUMNS))
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the window, counters and sampler state to one ``.npz``, atomically."""
@@ -211,11 +216,10 @@ class ReplayStore:
             **self.stats(), 'prioritized': self.prioritized, 'max_priority': self.max_priority,
             'rng': self.rng.bit_generator.state,
         }
-        arrays = {name: getattr(self.contents(), name) for name in COLUMNS}
+        contents = self.contents()
+        arrays = {name: getattr(contents, name) for name in COLUMNS}
         if self.tree is not None:
-            order = (self.position + np.arange(self.size)) % self.capacity if self.size == self.capacity \
-                else np.arange(self.size)
-            arrays['priority'] = self.tree.leaves(order)
+            arrays['priority'] = self._oldest_first(self.tree.leaves(np.arange(self.capacity)))
         arrays[_META_KEY] = np.frombuffer(json.dumps(metadata).encode(), dtype=np.uint8)
         atomic_write(target, lambda stream: np.savez(stream, **arrays))
         return target
