@@ -42,6 +42,8 @@ class EnvSimConfig:
     env: str = option('hallway', 'env name: hallway, gridworld or a Gymnasium id such as FrozenLake-v1')
     num_envs: int = option(1, 'copies of the env stepped together in one message', low=1, high=1_000_000)
     seed: int = option(0, 'seed of the env generator', low=0)
+    first_env_index: int = option(0, 'env index of the first env here; env nodes sharing a step topic '
+                                     'host disjoint ranges', low=0, high=2**40)
     max_episode_steps: int = option(0, 'time limit per episode (truncation); 0 takes the env default', low=0)
     env_options: str = option('{}', 'env options as a YAML mapping, e.g. "{map_name: 8x8, is_slippery: true}"')
     resend_period: float = option(1.0, 'seconds without progress before the current step is sent again',
@@ -67,10 +69,12 @@ class EnvSimNode(Node):
         self.config = declare_config(self, EnvSimConfig)
         config = self.config
         env = make_env(config.env, config.num_envs, config.max_episode_steps or None, config.options())
-        self.session = EnvSession(env, config.seed)
+        first_episode = time.time_ns() // 1000  # unique (env, episode) keys across restarts
+        self.session = EnvSession(env, config.seed, config.first_env_index, first_episode)
         self.info = EnvInfo(
             env=config.env, num_envs=env.num_envs, observation_size=env.observation_size,
-            action_size=env.action_size, num_actions=env.num_actions, num_states=env.num_states,
+            action_size=env.action_size, first_env_index=config.first_env_index,
+            num_actions=env.num_actions, num_states=env.num_states,
             max_episode_steps=env.max_episode_steps, seed=config.seed, options=config.options(),
         )
         self.invalid_actions = 0
@@ -96,7 +100,7 @@ class EnvSimNode(Node):
 
     def on_action(self, msg: Float64MultiArray) -> None:
         try:
-            actions = decode_action(msg, num_envs=self.info.num_envs, num_actions=self.info.num_actions)
+            actions = decode_action(msg, num_actions=self.info.num_actions)
         except InvalidMessage as error:
             self.invalid_actions += 1
             self.get_logger().warning(f'dropped action message ({self.invalid_actions} so far): {error}',
@@ -136,7 +140,8 @@ class EnvSimNode(Node):
         stats = self.session.stats
         self.get_logger().info(
             f'stopping: {stats.steps} steps, {stats.episodes} episodes, {stats.stale_actions} stale, '
-            f'{stats.duplicate_actions} duplicate and {self.invalid_actions} invalid action messages'
+            f'{stats.duplicate_actions} duplicate, {stats.foreign_actions} other nodes\' action rows '
+            f'and {self.invalid_actions} invalid action messages'
         )
 
 

@@ -5,7 +5,13 @@ envs. It hands out the current ``StepBatch``, takes action rows, and steps all
 N envs once every env has a valid action for its current step. Actions for
 another (episode, step) are stale and a second action for the same step is a
 duplicate (a second learner answering): both are counted and dropped, never
-applied. Episode ids are per env and count up from 0.
+applied.
+
+Several env nodes can share one step topic (scale-out): each hosts the env
+indices ``first_env_index .. first_env_index + N - 1`` and ignores action rows
+of the others. Episode ids count up per env from ``first_episode``; the node
+starts them at the wall clock in microseconds, so that (env, episode, step)
+stays a unique key when an env node restarts.
 """
 
 from __future__ import annotations
@@ -28,15 +34,19 @@ class SessionStats:
     """episodes started"""
     stale_actions: int = 0
     duplicate_actions: int = 0
+    foreign_actions: int = 0
+    """rows for envs hosted by another env node"""
 
 
 class EnvSession:
-    def __init__(self, env: BatchEnv, seed: int) -> None:
+    def __init__(self, env: BatchEnv, seed: int, first_env_index: int = 0, first_episode: int = 0) -> None:
         self.env = env
         self.seed = seed
+        self.first_env_index = first_env_index
+        self.env_index = first_env_index + np.arange(env.num_envs)
         self.stats = SessionStats()
         count = env.num_envs
-        self.episode = np.full(count, -1, dtype=np.int64)
+        self.episode = np.full(count, first_episode - 1, dtype=np.int64)
         self.step = np.zeros(count, dtype=np.int64)
         self.pending = np.full((count, env.action_size), np.nan)
         self.has_action = np.zeros(count, dtype=bool)
@@ -52,7 +62,7 @@ class EnvSession:
         self.stats.episodes += count
         self.has_action[:] = False
         self.current = StepBatch(
-            env_index=np.arange(count), episode=self.episode.copy(), step=self.step.copy(),
+            env_index=self.env_index, episode=self.episode.copy(), step=self.step.copy(),
             reward=np.zeros(count), terminated=np.zeros(count, dtype=bool),
             truncated=np.zeros(count, dtype=bool), action=np.full((count, self.env.action_size), np.nan),
             observation=observation,
@@ -61,7 +71,13 @@ class EnvSession:
 
     def offer(self, actions: ActionBatch) -> StepBatch | None:
         """Take action rows; return the next step batch once every env has its action."""
-        env = actions.env_index
+        env = actions.env_index - self.first_env_index
+        ours = (env >= 0) & (env < self.env.num_envs)
+        if not ours.all():
+            self.stats.foreign_actions += int(len(ours) - np.count_nonzero(ours))
+            actions = ActionBatch(actions.env_index[ours], actions.episode[ours], actions.step[ours],
+                                  actions.action[ours])
+            env = env[ours]
         current = (actions.episode == self.episode[env]) & (actions.step == self.step[env])
         duplicate = current & self.has_action[env]
         fresh = current & ~duplicate
@@ -90,7 +106,7 @@ class EnvSession:
         self.has_action[:] = False
         taken[started] = np.nan
         self.current = StepBatch(
-            env_index=np.arange(self.env.num_envs), episode=self.episode.copy(), step=self.step.copy(),
+            env_index=self.env_index, episode=self.episode.copy(), step=self.step.copy(),
             reward=result.reward, terminated=result.terminated, truncated=result.truncated,
             action=taken, observation=result.observation,
         )

@@ -25,11 +25,13 @@ def test_env_sim_sends_its_first_step_to_a_late_subscriber_and_resets_on_request
     steps = subscribe_steps(probe)
     probe.spin_until(lambda: infos and steps, 10, 'env_info and the first step')
     assert infos[0].env == 'hallway' and infos[0].num_states == 11 and infos[0].num_actions == 2
-    assert steps[0].step.tolist() == [0, 0, 0] and steps[0].episode.tolist() == [0, 0, 0]
+    first_episode = steps[0].episode
+    assert steps[0].step.tolist() == [0, 0, 0] and len(set(first_episode.tolist())) == 1
 
     reply = probe.call(Trigger, '/env_sim/reset', Trigger.Request())
     assert reply.success
-    probe.spin_until(lambda: any((batch.episode == 1).all() for batch in steps), 10, 'episode 1 after reset')
+    probe.spin_until(lambda: any((batch.episode == first_episode + 1).all() for batch in steps), 10,
+                     'the next episode after reset')
 
 
 def test_env_sim_steps_when_every_env_is_answered_and_ignores_stale_answers(launch, probe):
@@ -52,4 +54,4 @@ def test_env_sim_steps_when_every_env_is_answered_and_ignores_stale_answers(laun
     assert moved.observation[:, 0].tolist() == [1.0, 1.0]
     assert moved.action[:, 0].tolist() == [1.0, 1.0]
     env.interrupt()
-    assert '2 stale, 0 duplicate' in env.output()
+    assert '2 stale, 0 duplicate, 0 other' in env.output()
