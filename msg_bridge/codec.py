@@ -356,11 +356,22 @@ class EnvInfo:
     num_envs: int
     observation_size: int
     action_size: int = 1
+    first_env_index: int = 0
     num_actions: int | None = None
     num_states: int | None = None
     max_episode_steps: int | None = None
     seed: int | None = None
     options: dict = field(default_factory=dict)
+
+    @property
+    def env_limit(self) -> int:
+        """One past the last env index this env node hosts."""
+        return self.first_env_index + self.num_envs
+
+    def same_problem(self, other: EnvInfo) -> bool:
+        """Whether two env nodes serve the same MDP, so one learner can learn from both."""
+        keys = ('env', 'observation_size', 'action_size', 'num_actions', 'num_states', 'options')
+        return all(getattr(self, key) == getattr(other, key) for key in keys)
 
 
 def encode_env_info(info: EnvInfo) -> String:
