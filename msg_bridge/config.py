@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import zlib
 from typing import Any
+
+import numpy as np
 
 from msg_bridge.errors import ConfigError
 
-__all__ = ['option', 'validate', 'describe']
+__all__ = ['option', 'validate', 'describe', 'generator']
 
 
 def option(
@@ -77,3 +80,13 @@ def validate(config: Any) -> None:
             )
         if _bad(value, field):
             raise ConfigError(f'{type(config).__name__}.{field.name} = {value!r}: must be {describe(field)}')
+
+
+def generator(seed: int, stream: str) -> np.random.Generator:
+    """A seeded generator of its own for each component (DESIGN rule 8).
+
+    An env and an agent given the same seed must not draw the same numbers: a
+    Thompson sampler seeded like its bandit would sample the very arm means the
+    bandit drew. Mixing in the component's name keeps them independent.
+    """
+    return np.random.default_rng([seed, zlib.crc32(stream.encode())])

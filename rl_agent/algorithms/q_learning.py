@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from msg_bridge.config import option, validate
+from msg_bridge.config import generator, option, validate
 from msg_bridge.transitions import Transitions
 
 __all__ = ['QLearningConfig', 'QLearning', 'epsilon_greedy']
@@ -55,7 +55,7 @@ class QLearning:
     def __init__(self, num_states: int, num_actions: int, config: QLearningConfig) -> None:
         self.config = config
         self.q_values = np.zeros((num_states, num_actions))
-        self.rng = np.random.default_rng(config.seed)
+        self.rng = generator(config.seed, 'q_learning')
         self.steps = 0
 
     @property
