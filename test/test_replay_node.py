@@ -102,7 +102,10 @@ def test_replay_kill_9_and_restart_keeps_what_was_persisted(launch, tmp_path):
     wait_until(lambda: len(re.findall(PERSISTED, replay.output())) >= 3, 30, 'three writes of the replay file')
     replay.process.kill()
     replay.process.wait(timeout=5)
-    size, adds = map(int, re.findall(PERSISTED, replay.output())[-1])
+    writes = [(int(size), int(adds)) for size, adds in re.findall(PERSISTED, replay.output())]
+    steps = np.diff([adds for _, adds in writes])
+    assert ((steps >= 200) & (steps < 200 + NUM_ENVS)).all(), writes  # every persist_every, to the message
+    size, adds = writes[-1]
     saved = ReplayStore(500, 1)
     saved.load(path)
     assert saved.adds >= adds and len(saved) >= size  # the last logged write, or a newer complete one
@@ -168,3 +171,19 @@ def test_replay_node_serves_stored_transitions_to_the_client_that_asked(launch, 
         node.destroy_node()
     finally:
         rclpy.try_shutdown()
+
+
+@pytest.mark.slow
+def test_replay_node_ignores_steps_of_other_widths_than_its_file(launch, tmp_path):
+    path = tmp_path / 'replay.npz'
+    stored = ReplayStore(50, 4)
+    stored.add(numbered(0, 50))
+    stored.save(path)
+    replay = launch('replay_buffer', {'capacity': 50, 'persist_path': str(path)})
+    replay.wait_for('loaded 50 transitions', timeout=30)
+    launch('env_sim', {'env': 'hallway', 'num_envs': 2})  # obs[1], the file holds obs[4]
+    replay.wait_for(r'holds obs\[4\] action\[1\], /rl/step has obs\[1\] action\[1\]: steps ignored', timeout=30)
+    replay.interrupt(timeout=3.0)
+    again = ReplayStore(50, 4)
+    again.load(path)
+    np.testing.assert_array_equal(again.contents().reward, stored.contents().reward)
