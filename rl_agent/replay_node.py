@@ -54,6 +54,8 @@ MAX_BATCH_SIZE = 65_536
 
 @dataclass
 class ReplayConfig:
+    """Parameters of the replay_buffer node (the store's own settings have the same names)."""
+
     capacity: int = option(1000, 'transitions kept; the oldest fall out', low=1, high=100_000_000)
     batch_size: int = option(32, 'mini-batch size for a request that asks for 0', low=1, high=MAX_BATCH_SIZE)
     seed: int = option(0, 'seed of the sampling generator', low=0)
@@ -67,6 +69,8 @@ class ReplayConfig:
 
 
 class ReplayNode(Node):
+    """Steps in, transitions stored, mini-batches out on request; the store saved to persist_path."""
+
     def __init__(self) -> None:
         super().__init__('replay_buffer')
         self.config = declare_config(self, ReplayConfig)
