@@ -15,8 +15,13 @@ from msg_bridge.bag import BagMessage, Reader, Writer
 from msg_bridge.bag_metadata import qos_profile
 from msg_bridge.bag_play import Playback
 from msg_bridge.bag_schema import encode_float64_multiarray
-from msg_bridge.codec import encode_env_info, step_columns_label
+from msg_bridge.codec import ActionBatch, EnvInfo, encode_env_info, step_array, step_columns_label
 from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
+from rl_agent.algorithms.planning import greedy
+from rl_agent.policy_file import load_arrays
+from rl_env_sim.envs import make_env
+from rl_env_sim.envs.hallway import RIGHT
+from rl_env_sim.session import EnvSession
 
 MS = 1_000_000
 START = 1_700_000_000 * 1_000 * MS
@@ -112,3 +117,33 @@ def test_player_paused_steps_one_message_remaps_and_publishes_clock(launch, tmp_
         assert trigger(node, executor, '/player/resume').success
         spin_until(lambda: len(received) == 5, 'the other four steps')
     assert [m.data[2] for m in received] == [0.0, 1.0, 2.0, 3.0, 4.0]
+
+
+def write_random_hallway(path, messages: int, num_envs: int, spacing_ms: int) -> None:
+    """A hallway session with uniformly random actions, stepped in-process as env_sim steps it."""
+    env = make_env('hallway', num_envs)
+    session, rng = EnvSession(env, seed=5), np.random.default_rng(5)
+    info = EnvInfo(env='hallway', num_envs=num_envs, observation_size=1, num_actions=2, num_states=11,
+                   max_episode_steps=env.max_episode_steps, seed=5)
+    label = step_columns_label(1, 1)
+    with Writer(path) as writer:
+        writer.add_topic(ENV_INFO_TOPIC, 'std_msgs/msg/String', [qos_profile(depth=1, durability='transient_local')])
+        writer.add_topic(STEP_TOPIC, 'std_msgs/msg/Float64MultiArray', [qos_profile(depth=100)])
+        writer.write(ENV_INFO_TOPIC, serialize_message(encode_env_info(info)), START)
+        batch = session.reset()
+        for number in range(messages):
+            writer.write(STEP_TOPIC, encode_float64_multiarray(step_array(batch), label),
+                         START + (number + 1) * spacing_ms * MS)
+            actions = rng.integers(0, 2, size=(num_envs, 1)).astype(float)
+            batch = session.offer(ActionBatch(batch.env_index, batch.episode, batch.step, actions))
+
+
+@pytest.mark.slow
+def test_player_replayed_random_session_trains_a_learner_as_if_live(launch, tmp_path):
+    path = tmp_path / 'random'
+    write_random_hallway(path, 1_000, 16, 3)
+    learner = launch('learner', {'policy_path': str(tmp_path / 'q'), 'max_steps': 12_000, 'gamma': 0.99})
+    launch('player', {'bag': str(path), 'wait_for_subscribers': 1})
+    learner.wait_for(r'training done after (\d+) steps', timeout=60)
+    q_values = load_arrays(tmp_path / 'q')[0]['q_values']
+    assert greedy(q_values)[0] == RIGHT, q_values[0]  # off-policy: the greedy policy, not the random one
