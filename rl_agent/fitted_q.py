@@ -18,6 +18,8 @@ import argparse
 import dataclasses
 import functools
 import json
+import os
+import random
 import sys
 import time
 from pathlib import Path
@@ -41,7 +43,7 @@ from rl_agent.algorithms.fitted_q import (
 )
 from rl_agent.policy_file import load_arrays, save_arrays
 
-__all__ = ['Dataset', 'load_dataset', 'train', 'evaluate', 'main']
+__all__ = ['Dataset', 'load_dataset', 'train', 'evaluate', 'online', 'main']
 
 POLICY = 'policy'
 
@@ -242,11 +244,69 @@ def evaluate(policy_dir: str | Path, bags: list[str], *, episodes: int = 200, se
     return report
 
 
-def _add_config_options(parser: argparse.ArgumentParser) -> None:
+def ros_environment() -> dict[str, str]:
+    """This machine only, on a domain of its own unless ROS_DOMAIN_ID is set."""
+    environment = dict(os.environ)
+    environment.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 100)))
+    environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    environment.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    environment['PYTHONUNBUFFERED'] = '1'
+    return environment
+
+
+def _parameter(value):
+    """A float as ``-p name:=value`` parses back to a float (YAML reads ``1e-06`` as a string)."""
+    return np.format_float_positional(value, trim='0') if isinstance(value, float) else value
+
+
+def online(env: str, num_envs: int, steps: int, config: FittedQConfig, out: str | Path, *, seed: int = 0,
+           timeout: float = 600.0, episodes: int = 200) -> dict:
+    """The notes' online fitted Q through the real nodes, then an offline refit on what was recorded.
+
+    env_sim and the learner (``algorithm:=fitted_q`` in train mode) run as
+    processes over DDS while the recorder writes everything under /rl to
+    ``out/bag``: the learner gathers ``refit_every`` steps with its current
+    epsilon-greedy policy, refits on all it has, and goes on until ``steps``.
+    Then ``train`` fits the recorded bag offline into ``out/offline``.
+    Returns both policies' evaluations on the sim env.
+    """
+    from rl_agent.processes import NodeProcess, wait_until
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    environment, bag_path, policy_path = ros_environment(), out / 'bag', out / 'online_policy'
+    learner_parameters = {
+        'algorithm': 'fitted_q', 'mode': 'train', 'policy_path': str(policy_path), 'max_steps': steps,
+        'exit_when_done': True, 'log_every': 50,
+        **{name: _parameter(value) for name, value in dataclasses.asdict(config).items()},
+    }
+    recorder = NodeProcess.node('recorder', {'output': str(bag_path)}, environment, out)
+    nodes = [recorder, NodeProcess.node('env_sim', {'env': env, 'num_envs': num_envs, 'seed': seed},
+                                        environment, out)]
+    try:
+        recorder.wait_for('subscribed to /rl/step', timeout=60)
+        recorder.wait_for('subscribed to /rl/env_info', timeout=60)
+        learner = NodeProcess.node('learner', learner_parameters, environment, out)
+        nodes.append(learner)
+        wait_until(lambda: learner.process.poll() is not None, timeout, f'{steps} online fitted-Q steps on {env}')
+        if learner.process.returncode != 0:
+            raise RlError(f'learner exited with {learner.process.returncode}: {learner.output()[-500:]}')
+    finally:
+        for node in reversed(nodes):
+            node.stop()
+    agent, metadata = load_policy(policy_path)
+    info = EnvInfo(**metadata['env'])
+    offline = train(load_dataset([str(bag_path)]), config, out / 'offline', progress=False, episodes=episodes)
+    return {'online': sim_evaluation(agent, info, config.gamma, episodes, seed), 'online_fits': metadata['fits'],
+            'online_steps': metadata['steps'], 'offline': offline['sim'], 'bag': str(bag_path),
+            'transitions': offline['transitions']}
+
+
+def _add_config_options(parser: argparse.ArgumentParser, online_options: bool = False) -> None:
     """One option per FittedQConfig field, with the field's help and allowed values."""
     for field in dataclasses.fields(FittedQConfig):
-        if field.name in ('epsilon', 'refit_every'):
-            continue  # online settings: the learner node's parameters
+        if field.name in ('epsilon', 'refit_every') and not online_options:
+            continue  # settings of the online loop only
         parser.add_argument(f'--{field.name.replace("_", "-")}', dest=field.name, type=type(field.default),
                             default=field.default,
                             help=f'{field.metadata["help"]}; {describe(field)} (default {field.default})')
@@ -268,18 +328,34 @@ def _parser() -> argparse.ArgumentParser:
     evaluate_parser.add_argument('bags', nargs='*', help='bags for fitted-Q evaluation (FQE), offline')
     evaluate_parser.add_argument('--episodes', type=int, default=200, help='greedy episodes on the sim env')
     evaluate_parser.add_argument('--seed', type=int, default=0, help='seed of the greedy episodes')
+    online_parser = commands.add_parser('online', help='online fitted Q through env_sim and the learner, recorded')
+    online_parser.add_argument('--env', required=True, help='env name, as env_sim takes it')
+    online_parser.add_argument('--num-envs', type=int, default=16, help='envs in the env_sim node')
+    online_parser.add_argument('--steps', type=int, default=20_000, help='env steps to gather in all')
+    online_parser.add_argument('--out', required=True, help='directory for the bag, the policies and the logs')
+    online_parser.add_argument('--episodes', type=int, default=200, help='greedy episodes on the sim env '
+                               'when it has no known model')
+    _add_config_options(online_parser, online_options=True)
     return parser
+
+
+def _config(options: argparse.Namespace) -> FittedQConfig:
+    names = [field.name for field in dataclasses.fields(FittedQConfig) if hasattr(options, field.name)]
+    return FittedQConfig(**{name: getattr(options, name) for name in names})
 
 
 def _run(options: argparse.Namespace) -> None:
     if options.command == 'train':
-        names = [field.name for field in dataclasses.fields(FittedQConfig) if hasattr(options, field.name)]
-        config = FittedQConfig(**{name: getattr(options, name) for name in names})
+        config = _config(options)
         dataset = load_dataset(options.bags, options.topic)
         summary = train(dataset, config, options.out, progress=not options.no_progress,
                         episodes=options.episodes)
         print(f'fitted_q train: {", ".join(dataset.sources)} -> {options.out}')
         print(_table(summary_rows(summary)))
+    elif options.command == 'online':
+        report = online(options.env, options.num_envs, options.steps, _config(options), options.out,
+                        seed=options.seed, episodes=options.episodes)
+        print(json.dumps(report, indent=2))
     else:
         print(json.dumps(evaluate(options.policy, options.bags, episodes=options.episodes, seed=options.seed),
                          indent=2))

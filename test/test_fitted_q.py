@@ -71,19 +71,6 @@ def test_fitted_q_tabular_cliff_walking_optimal():
     assert returns['mc/mean_return'] == -13.0
 
 
-def test_fitted_q_tabular_taxi_near_optimal_return():
-    data, env = random_data('Taxi-v4', 32, 2000)
-    result = fitted_q_iteration(data, FittedQConfig(gamma=0.99, iterations=500), env.num_actions, env.num_states)
-    optimal = value_iteration(env.model.transition_matrix(), env.model.expected_reward(), 0.99).q_values
-
-    def optimal_policy(observation):
-        return np.argmax(optimal[observation[:, 0].astype(np.int64)], axis=1)
-
-    fitted = monte_carlo_returns(make_env('Taxi-v4', 64), result.policy, 1000, 0.99, seed=3)['mc/mean_return']
-    best = monte_carlo_returns(make_env('Taxi-v4', 64), optimal_policy, 1000, 0.99, seed=3)['mc/mean_return']
-    assert fitted >= 0.95 * best
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize('regressor', ['extra_trees', 'linear'])
 def test_fitted_q_cart_pole_beats_behaviour(regressor):

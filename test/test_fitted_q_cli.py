@@ -144,3 +144,37 @@ def test_fitted_q_learner_node_serves_a_fitted_policy(tmp_path, launch):
     match = learner.wait_for(r'episodes=\d+ steps=\d+ mean_return=(-?[\d.]+)', timeout=30)
     assert float(match.group(1)) == -13.0
     assert 'loaded' in learner.output()
+
+
+def test_fitted_q_cli_taxi_bag_reaches_95_percent_of_optimal_return(tmp_path):
+    bags = [dataset_bag(tmp_path, 'Taxi-v4', 'taxi_random', 32, 2000)]
+    train(tmp_path, bags, '--iterations', '500')
+    agent, _ = load_policy(tmp_path / 'fit')
+    model = make_env('Taxi-v4', 1).model
+    from rl_agent.algorithms.fitted_q import monte_carlo_returns
+    from rl_agent.algorithms.planning import value_iteration
+
+    optimal = value_iteration(model.transition_matrix(), model.expected_reward(), 0.99).q_values
+
+    def optimal_policy(observation):
+        return np.argmax(optimal[observation[:, 0].astype(np.int64)], axis=1)
+
+    fitted = monte_carlo_returns(make_env('Taxi-v4', 64), lambda o: agent.act(o, explore=False), 1000, 0.99, 3)
+    best = monte_carlo_returns(make_env('Taxi-v4', 64), optimal_policy, 1000, 0.99, 3)
+    assert fitted['mc/mean_return'] >= 0.95 * best['mc/mean_return']
+
+
+@pytest.mark.slow
+def test_fitted_q_cli_online_through_nodes_records_and_refits(tmp_path, ros_env, monkeypatch, capsys):
+    # The learner refits on all it gathered every 2000 steps; the recorder keeps every step in a bag.
+    for name, value in ros_env.items():
+        monkeypatch.setenv(name, value)
+    out = tmp_path / 'online'
+    assert main(['online', '--env', 'FrozenLake-v1', '--num-envs', '16', '--steps', '8000', '--refit-every', '2000',
+                 '--epsilon', '0.3', '--iterations', '1000', '--out', str(out)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report['online_fits'] >= 3
+    assert report['transitions'] >= 8000
+    assert report['online']['ratio'] >= 0.9
+    assert report['offline']['ratio'] >= 0.9
+    assert (out / 'bag' / 'metadata.yaml').exists()

@@ -51,6 +51,7 @@ __all__ = [
 ]
 
 REGRESSORS = ('tabular', 'linear', 'extra_trees', 'neural')
+SMALL_BATCH = 256
 
 
 @dataclass
@@ -173,7 +174,8 @@ class ForestQ:
         self._predict = predict  # scikit-learn's own, faster, while training
 
     def values(self, observation: np.ndarray) -> np.ndarray:
-        if self._predict is not None:
+        # scikit-learn is faster on a data set, numpy on the few rows of one env step.
+        if self._predict is not None and len(observation) > SMALL_BATCH:
             return self._predict(observation)
         return self.traverse(observation)
 
@@ -749,4 +751,5 @@ class FittedQAgent:
 
     def metadata(self) -> dict:
         return {'algorithm': 'fitted_q', 'steps': self.steps, 'config': dataclasses.asdict(self.config),
-                'regressor': self.q.kind if self.q is not None else self.config.regressor}
+                'regressor': self.q.kind if self.q is not None else self.config.regressor, 'fits': self.fits,
+                'num_actions': self.num_actions, 'num_states': self.num_states}
