@@ -141,8 +141,8 @@ class ReplayStore:
             column[self.position:self.position + first] = values[start:start + first]
             column[:kept - first] = values[start + first:]
         if self.tree is not None:
-            slots = (self.position + np.arange(kept)) % self.capacity
-            self.tree.update(slots, np.full(kept, self.max_priority))
+            self.tree.fill(self.position, self.position + first, self.max_priority)
+            self.tree.fill(0, kept - first, self.max_priority)
         self.adds += count
         self.drops += max(0, self.size + count - self.capacity)
         self.size = min(self.capacity, self.size + count)

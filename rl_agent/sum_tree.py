@@ -58,6 +58,16 @@ class SumTree:
                 node = node[np.append(True, node[1:] != node[:-1])]
             self.nodes[node] = self.nodes[2 * node] + self.nodes[2 * node + 1]
 
+    def fill(self, start: int, stop: int, priority: float) -> None:
+        """Give slots start..stop-1 one priority; their ancestors are contiguous too, so slices do it."""
+        if stop <= start:
+            return
+        low, high = self.leaf_base + start, self.leaf_base + stop - 1
+        self.nodes[low:high + 1] = priority
+        for _ in range(self.depth):
+            low, high = low >> 1, high >> 1
+            self.nodes[low:high + 1] = self.nodes[2 * low:2 * high + 2:2] + self.nodes[2 * low + 1:2 * high + 2:2]
+
     def find(self, values: np.ndarray) -> np.ndarray:
         """For each value in [0, total), the slot whose priority interval contains it."""
         node = np.ones(len(values), dtype=np.int64)

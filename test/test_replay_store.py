@@ -132,6 +132,17 @@ def test_sum_tree_finds_the_slot_of_each_prefix_sum():
     assert tree.total == 7.0
 
 
+
+def test_sum_tree_fill_of_a_range_equals_updating_each_slot():
+    priorities = np.random.default_rng(2).random(37)
+    filled, updated = SumTree(37), SumTree(37)
+    for tree in (filled, updated):
+        tree.update(np.arange(37), priorities)
+    for start, stop in ((0, 5), (30, 37), (11, 12), (3, 29)):
+        filled.fill(start, stop, float(stop))
+        updated.update(np.arange(start, stop), np.full(stop - start, float(stop)))
+        np.testing.assert_allclose(filled.nodes, updated.nodes)
+
 def test_replay_store_prioritized_draws_follow_priorities_and_weights_correct_them():
     alpha, beta, epsilon = 0.5, 0.4, 0.0
     store = ReplayStore(4, 4, seed=1, prioritized=True, alpha=alpha, beta=beta, epsilon=epsilon)
