@@ -1,0 +1,72 @@
+"""Scale-out over DDS: three env_sim hosts and a learner host, discovery by static peers only.
+
+The hosts are network namespaces (test/netns.py) whose only addresses are on
+their veth links. DDS runs over UDP only (no shared memory, which would
+bypass the links), with automatic discovery kept to each host's loopback and
+the other hosts named in ROS_STATIC_PEERS: no multicast crosses the links.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from netns import TestNetwork
+
+from msg_bridge.bag import read_steps
+from rl_agent.algorithms.planning import greedy
+from rl_agent.policy_file import load_arrays
+from rl_agent.processes import NodeProcess, executable
+from rl_env_sim.envs.hallway import RIGHT
+
+ENV_HOSTS = 3
+ENVS_PER_HOST = 8
+
+unavailable = TestNetwork.available()
+pytestmark = pytest.mark.skipif(unavailable is not None, reason=f'no test hosts: {unavailable}')
+
+
+def dds_environment(ros_env: dict[str, str], hosts) -> dict[str, str]:
+    environment = dict(ros_env)
+    environment['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    environment['ROS_STATIC_PEERS'] = ';'.join(host.address for host in hosts)
+    environment['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'
+    return environment
+
+
+def node_on(host, name: str, parameters: dict, environment, log_dir) -> NodeProcess:
+    arguments = [executable(name), '--ros-args']
+    for key, value in parameters.items():
+        arguments += ['-p', f'{key}:={value}']
+    return NodeProcess(host.command(arguments), environment, log_dir / f'{name}_{host.namespace}.log')
+
+
+@pytest.mark.slow
+def test_one_learner_trains_from_env_nodes_on_three_hosts(tmp_path, ros_env):
+    nodes: list[NodeProcess] = []
+    network = TestNetwork(ENV_HOSTS + 1)
+    with network as hosts:
+        environment = dds_environment(ros_env, hosts)
+        learner_host = hosts[-1]
+        try:
+            bag = tmp_path / 'bag'
+            nodes.append(node_on(learner_host, 'recorder', {'output': str(bag)}, environment, tmp_path))
+            for number, host in enumerate(hosts[:ENV_HOSTS]):
+                nodes.append(node_on(host, 'env_sim', {
+                    'env': 'hallway', 'num_envs': ENVS_PER_HOST, 'first_env_index': number * ENVS_PER_HOST,
+                    'seed': number,
+                }, environment, tmp_path))
+            learner = node_on(learner_host, 'learner', {
+                'policy_path': str(tmp_path / 'policy'), 'max_steps': 60_000, 'epsilon_decay_steps': 30_000,
+            }, environment, tmp_path)
+            nodes.append(learner)
+            learner.wait_for(r'training done after \d+ steps', timeout=240)
+        finally:
+            for node in reversed(nodes):
+                node.stop()
+        counters = [network.port_counters(host) for host in hosts]
+    policy, _ = load_arrays(tmp_path / 'policy')
+    assert greedy(policy['q_values'])[0] == RIGHT
+    assert all(counter['bytes'] > 100_000 for counter in counters), counters  # the steps crossed the links
+    assert all(counter['multicast'] == 0 for counter in counters), counters
+    recorded = np.bincount(read_steps(bag).env_index // ENVS_PER_HOST, minlength=ENV_HOSTS)
+    assert len(recorded) == ENV_HOSTS and (recorded > 1000).all(), recorded  # every host's steps, recorded
