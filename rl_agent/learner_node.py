@@ -65,6 +65,8 @@ class LearnerNode(Node):
         self.build_agent = entry.build
         self.agent = None
         self.info: EnvInfo | None = None
+        self.env_limit = 0  # one past the highest env index of the env nodes heard of
+        self.early_step: Float64MultiArray | None = None
         self.builder: TransitionBuilder | None = None
         self.stats = EpisodeStats()
         self.done = False
@@ -72,6 +74,7 @@ class LearnerNode(Node):
         self.invalid_steps = 0
         self.saved_at = 0
         self.started = time.monotonic()
+        self.first_step: float | None = None
         depth = self.config.qos_depth
         self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
         self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos())
@@ -91,9 +94,13 @@ class LearnerNode(Node):
     def on_env_info(self, msg: String) -> None:
         info = decode_env_info(msg)
         if self.info is not None:
-            if info != self.info:
-                self.get_logger().warning(f'ignored a different env description: {info}')
+            if not info.same_problem(self.info):
+                self.get_logger().warning(f'ignored an env node serving another problem: {info}')
+            elif info.env_limit > self.env_limit:
+                self.env_limit = info.env_limit
+                self.get_logger().info(f'learning from envs below {self.env_limit} too')
             return
+        self.env_limit = info.env_limit
         self.agent = self.build_agent(info, self.algorithm_config)
         if self.config.mode == 'eval':
             restore(self.agent, self.config.policy_path, self.config.algorithm)
@@ -101,19 +108,26 @@ class LearnerNode(Node):
         self.info = info
         self.builder = TransitionBuilder(info.action_size)
         self.get_logger().info(f'{self.config.mode}: {self.config.algorithm} on {info.env} x{info.num_envs}')
+        if self.early_step is not None:
+            self.on_step(self.early_step)
 
     def on_step(self, msg: Float64MultiArray) -> None:
-        if self.info is None or (self.done and self.config.mode == 'train'):
+        if self.info is None:
+            self.early_step = msg  # answered as soon as the env description arrives
+            return
+        if self.done and self.config.mode == 'train':
             return
         if self.replay is not None and not self.replay.connected:
             return  # env_sim sends the step again; learning starts with the replay node in place
         try:
-            batch = decode_step(msg, num_envs=self.info.num_envs, num_actions=self.info.num_actions)
+            batch = decode_step(msg, num_envs=self.env_limit, num_actions=self.info.num_actions)
         except InvalidMessage as error:
             self.invalid_steps += 1
             self.get_logger().warning(f'dropped step message ({self.invalid_steps} so far): {error}',
                                       throttle_duration_sec=5.0)
             return
+        if self.first_step is None:
+            self.first_step = time.monotonic()
         transitions, new = self.builder.add(batch.rows)
         if self.training:
             self.agent.update(transitions)
@@ -146,7 +160,7 @@ class LearnerNode(Node):
         if self.info is None:
             return
         try:
-            truth = decode_ground_truth(msg, num_envs=self.info.num_envs)
+            truth = decode_ground_truth(msg, num_envs=self.env_limit)
         except InvalidMessage as error:
             self.get_logger().warning(f'dropped ground truth message: {error}', throttle_duration_sec=5.0)
             return
@@ -192,6 +206,7 @@ class LearnerNode(Node):
         metadata = {
             **self.agent.metadata(), 'env': self.info.__dict__, 'episodes': self.stats.episodes,
             'env_steps': self.stats.steps, 'wall_seconds': time.monotonic() - self.started,
+            'train_seconds': time.monotonic() - (self.first_step or self.started),
             'recent_mean_return': self.stats.recent_mean(),
         }
         path = save_arrays(self.config.policy_path, self.agent.state(), metadata)
