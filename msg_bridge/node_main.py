@@ -5,6 +5,7 @@ naming the parameter and exits with status 2, no traceback), spins it on the
 EventsExecutor (the fastest executor in the Jazzy wheels, see
 bench/closed_loop.py), and on SIGINT, SIGTERM or an external shutdown lets
 the node finish (``node.close()``: save tables, close bags) before it exits.
+A signal only sets a flag, read between callbacks, so no callback is cut in half.
 
 The loop calls ``spin_once`` with a short timeout rather than ``spin()``: in
 the Jazzy wheels the EventsExecutor's ``spin()`` busy-waits at 100% CPU and
@@ -31,8 +32,19 @@ __all__ = ['run_node']
 SPIN_TIMEOUT = 0.1
 
 
-def _interrupt(signum: int, frame) -> None:
-    raise KeyboardInterrupt
+class _StopRequest:
+    """Set by SIGINT or SIGTERM, read by the spin loop between callbacks.
+
+    A handler that raised KeyboardInterrupt instead could land inside a
+    callback run by the executor's C++ code, which turns it into a
+    RuntimeError and an exit status of 1.
+    """
+
+    requested = False
+
+    @classmethod
+    def handle(cls, signum: int, frame) -> None:
+        cls.requested = True
 
 
 def run_node(build: Callable[[], Node], args: list[str] | None = None) -> int:
@@ -40,19 +52,19 @@ def run_node(build: Callable[[], Node], args: list[str] | None = None) -> int:
     # Python's own handlers, not rclpy's: the context stays valid until close() has
     # logged, saved and published its last words.
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGINT, _interrupt)
-    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _StopRequest.handle)
+    signal.signal(signal.SIGTERM, _StopRequest.handle)
     node = None
     try:
         node = build()
         executor = EventsExecutor()
         executor.add_node(node)
-        while rclpy.ok() and not getattr(node, 'finished', False):
+        while rclpy.ok() and not getattr(node, 'finished', False) and not _StopRequest.requested:
             executor.spin_once(timeout_sec=SPIN_TIMEOUT)
     except (ConfigError, PolicyFileError) as error:
         print(f'error: {error}', file=sys.stderr)
         return 2
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
     finally:
         if node is not None:

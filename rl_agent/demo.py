@@ -52,7 +52,7 @@ def train_online(out: Path, environment: dict[str, str], num_envs: int, steps: i
         NodeProcess.node('env_sim', {'env': ENV, 'num_envs': num_envs, 'seed': 0}, environment, out),
         NodeProcess.node('learner', {
             'policy_path': str(policy), 'max_steps': steps, 'exit_when_done': True, 'gamma': GAMMA,
-            'epsilon_decay_steps': steps // 4, 'seed': 0,
+            'epsilon_decay_steps': steps // 4, 'seed': 0, 'resume': False,
         }, environment, out),
     ]
     try:

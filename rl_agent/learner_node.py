@@ -30,7 +30,7 @@ from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, GROUND_TRUTH_TOPIC, 
 from msg_bridge.transitions import TransitionBuilder, Transitions
 from rl_agent.algorithms import ALGORITHMS, algorithm_entry
 from rl_agent.episode_stats import EpisodeStats
-from rl_agent.policy_file import restore, save_arrays
+from rl_agent.policy_file import policy_exists, restore, save_arrays
 from rl_agent.replay_node import ReplayClient
 
 __all__ = ['LearnerConfig', 'LearnerNode', 'main']
@@ -43,6 +43,7 @@ class LearnerConfig:
     policy_path: str = option('', 'policy file (.npz + .json): saved in train, loaded in eval; empty: none')
     max_steps: int = option(0, 'env steps to train for (0: no limit); the policy is saved then', low=0)
     checkpoint_every: int = option(0, 'save the policy every this many env steps (0: only at the end)', low=0)
+    resume: bool = option(True, 'train mode: go on from policy_path when it exists (a restart after a crash)')
     exit_when_done: bool = option(False, 'exit the process once max_steps is reached')
     log_every: int = option(200, 'log one line every this many finished episodes', low=1)
     qos_depth: int = option(100, 'history depth of the step and action topics', low=1, high=100_000)
@@ -105,6 +106,8 @@ class LearnerNode(Node):
         if self.config.mode == 'eval':
             restore(self.agent, self.config.policy_path, self.config.algorithm)
             self.get_logger().info(f'loaded {self.config.policy_path}')
+        elif self.config.resume and self.config.policy_path and policy_exists(self.config.policy_path):
+            self.resume()
         self.info = info
         self.builder = TransitionBuilder(info.action_size)
         self.get_logger().info(f'{self.config.mode}: {self.config.algorithm} on {info.env} x{info.num_envs}')
@@ -184,6 +187,15 @@ class LearnerNode(Node):
             self.save()
             self.get_logger().info(f'training done after {steps} steps')
             self.finished = self.config.exit_when_done
+
+    def resume(self) -> None:
+        """Go on from the last checkpoint: the table, the exploration schedule and the step count."""
+        metadata = restore(self.agent, self.config.policy_path, self.config.algorithm)
+        if hasattr(self.agent, 'steps'):
+            self.agent.steps = int(metadata.get('steps', 0))
+        self.stats.steps = self.saved_at = int(metadata.get('env_steps', 0))
+        self.stats.episodes = int(metadata.get('episodes', 0))
+        self.get_logger().info(f'resumed from {self.config.policy_path} at {self.stats.steps} steps')
 
     def log_progress(self) -> None:
         elapsed = max(time.monotonic() - self.started, 1e-9)

@@ -18,7 +18,7 @@ import numpy as np
 
 from msg_bridge.errors import PolicyFileError
 
-__all__ = ['FORMAT_VERSION', 'save_arrays', 'load_arrays', 'atomic_write', 'restore']
+__all__ = ['FORMAT_VERSION', 'save_arrays', 'load_arrays', 'atomic_write', 'restore', 'policy_exists']
 
 FORMAT_VERSION = 1
 
@@ -43,6 +43,11 @@ def atomic_write(target: Path, write) -> None:
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+
+
+def policy_exists(path: str | os.PathLike) -> bool:
+    """Whether a policy was saved at ``path`` (both of its files are there)."""
+    return all(part.exists() for part in _paths(path))
 
 
 def save_arrays(path: str | os.PathLike, arrays: dict[str, np.ndarray], metadata: dict) -> Path:

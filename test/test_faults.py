@@ -1,0 +1,40 @@
+"""Faults during training: kill -9 and restart of the env and the learner, and training still succeeds."""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+from test_closed_loop import GAMMA, TRAINED, exact_values
+
+from rl_agent.policy_file import load_arrays
+
+ENV = {'env': 'FrozenLake-v1', 'num_envs': 64, 'resend_period': 0.2}
+
+
+@pytest.mark.slow
+def test_kill_9_of_env_and_learner_mid_training_still_reaches_95_percent(launch, tmp_path):
+    learner_parameters = {
+        'policy_path': str(tmp_path / 'policy'), 'max_steps': 200_000, 'epsilon_decay_steps': 50_000,
+        'gamma': GAMMA, 'checkpoint_every': 20_000, 'log_every': 100,
+    }
+    env = launch('env_sim', ENV)
+    learner = launch('learner', learner_parameters)
+    learner.wait_for(r'saved policy to \S+ at [2-9]\d{4} steps', timeout=120)
+
+    env.process.send_signal(signal.SIGKILL)
+    env.process.wait(timeout=5)
+    launch('env_sim', {**ENV, 'seed': 1})  # a new env node: new episodes, same env indices
+    learner.wait_for(r'saved policy to \S+ at [6-9]\d{4} steps', timeout=120)
+
+    learner.process.send_signal(signal.SIGKILL)
+    learner.process.wait(timeout=5)
+    checkpoint, metadata = load_arrays(tmp_path / 'policy')  # the last atomic write is whole
+    restarted = launch('learner', learner_parameters)
+    match = restarted.wait_for(r'resumed from \S+ at (\d+) steps', timeout=60)
+    assert int(match.group(1)) == metadata['env_steps'] >= 60_000
+    restarted.wait_for(TRAINED, timeout=120)
+
+    arrays, _ = load_arrays(tmp_path / 'policy')
+    learned, optimal = exact_values('FrozenLake-v1', arrays['q_values'])
+    assert learned >= 0.95 * optimal
