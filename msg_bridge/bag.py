@@ -586,8 +586,7 @@ def _parse_layout(data: bytes, what: str) -> _Layout:
 def _step_rows(records: np.ndarray, starts: np.ndarray, size: int, what: str) -> tuple[np.ndarray, list[str]]:
     """Rows of step messages of one size: the header parsed once, the data gathered in one go."""
     layout = _parse_layout(records[starts[0]:starts[0] + size].tobytes(), what)
-    heads = gather(records, starts, layout.header)
-    same = (heads[:, layout.significant] == heads[0, layout.significant]).all(axis=1)
+    same = _same_header(gather(records, starts, layout.header), layout.significant)
     if not same.all():  # rows and columns differ at the same byte size: parse those one by one
         rows, labels = _step_rows(records, starts[same], size, what)
         parts, found = [rows], set(labels)
@@ -597,7 +596,21 @@ def _step_rows(records: np.ndarray, starts: np.ndarray, size: int, what: str) ->
             found.update(more_labels)
         return np.vstack(parts), sorted(found)
     payload = gather(records, starts + layout.header, 8 * layout.count * layout.width)
-    return payload.view('<f8').reshape(-1, layout.width), [layout.columns]
+    # Records start anywhere, so the doubles are unaligned: copy bytes first, then view them aligned.
+    return np.ascontiguousarray(payload).view('<f8').reshape(-1, layout.width), [layout.columns]
+
+
+def _same_header(heads: np.ndarray, significant: np.ndarray) -> np.ndarray:
+    """Which headers equal the first one in every byte that is not padding.
+
+    Compared eight bytes at a time (uint64 words under a byte mask), the rest byte by byte.
+    """
+    words = heads.shape[1] // 8 * 8
+    mask = np.where(significant[:words], 0xFF, 0).astype(np.uint8).view('<u8')
+    packed = heads[:, :words].view('<u8') & mask
+    same = (packed == packed[0]).all(axis=1)
+    tail = heads[:, words:][:, significant[words:]]
+    return same & (tail == tail[0]).all(axis=1)
 
 
 def step_rows(data: bytes, what: str = 'step message') -> np.ndarray:
