@@ -120,6 +120,7 @@ def plot_losses(result: FitResult, path: Path) -> None:
     axes.plot(iterations, [record.train_loss for record in result.history], label='training')
     axes.plot(iterations, [record.holdout_loss for record in result.history], label='held out')
     axes.set_yscale('log')
+    axes.xaxis.get_major_locator().set_params(integer=True)
     axes.set_xlabel('iteration')
     axes.set_ylabel('mean squared Bellman error')
     axes.set_title(f'fitted Q ({result.config.regressor}, gamma {result.config.gamma})')

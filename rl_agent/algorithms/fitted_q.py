@@ -69,7 +69,7 @@ class FittedQConfig:
     degree: int = option(2, 'linear: degree of the polynomial features', low=1, high=6)
     ridge: float = option(1e-6, 'linear: ridge penalty (relative to the sample count)', low=0.0)
     hidden: int = option(32, 'neural: units in each of the two hidden layers', low=1, high=4096)
-    epochs: int = option(20, 'neural: training epochs per iteration (warm-started)', low=1)
+    epochs: int = option(100, 'neural: training epochs per iteration (warm-started)', low=1)
     epsilon: float = option(0.1, 'online: exploration rate of the epsilon-greedy behaviour policy',
                             low=0.0, high=1.0)
     refit_every: int = option(1000, 'online (learner train mode): refit on all data gathered so far every '
