@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from math import comb
 
 import numpy as np
@@ -208,11 +209,11 @@ def test_q_approx_config_refuses_bad_values():
     assert ALGORITHMS['q_approx'].config is QApproxConfig
 
 
-# CartPole-v1, in-process with the agent the learner node builds
+# Continuous-observation envs, in-process with the agent the learner node builds
 
-def greedy_returns(agent: QApprox, episodes: int, seed: int) -> np.ndarray:
-    """Undiscounted return of one greedy episode in each of ``episodes`` CartPole copies."""
-    env = make_env('CartPole-v1', episodes)
+def greedy_returns(agent: QApprox, env_name: str, episodes: int, seed: int) -> np.ndarray:
+    """Undiscounted return of one greedy episode in each of ``episodes`` copies of the env."""
+    env = make_env(env_name, episodes)
     observation = env.reset(seed=seed)
     returns, ended = np.zeros(episodes), np.zeros(episodes, dtype=bool)
     while not ended.all():
@@ -223,22 +224,22 @@ def greedy_returns(agent: QApprox, episodes: int, seed: int) -> np.ndarray:
     return returns
 
 
-def train_cartpole(agent: QApprox, num_envs: int, max_steps: int, check_every: int) -> int:
-    """Train as the learner node does (session, step rows, transition builder) until greedy play hits the cap.
+def train(agent: QApprox, env_name: str, num_envs: int, max_steps: int,
+          solved: Callable[[], bool] | None = None, check_every: int = 2_000) -> int:
+    """Train as the learner node does (session, step rows, transition builder); returns the env steps used.
 
-    Every ``check_every`` env steps, 10 greedy episodes (seeds apart from the
-    final evaluation's) decide whether to stop; returns the env steps used.
+    :param solved: asked every ``check_every`` env steps; training stops once it says yes.
     """
-    session = EnvSession(make_env('CartPole-v1', num_envs), agent.config.seed)
+    session = EnvSession(make_env(env_name, num_envs), agent.config.seed)
     builder = TransitionBuilder(1)
     batch = session.reset()
     next_check = check_every
     while agent.steps < max_steps:
         transitions, _ = builder.add(step_array(batch))
         agent.update(transitions)
-        if agent.steps >= next_check:
+        if solved is not None and agent.steps >= next_check:
             next_check += check_every
-            if greedy_returns(agent, 10, seed=100).min() >= CAP:
+            if solved():
                 break
         actions = agent.act(batch.observation)[:, None]
         batch = session.offer(ActionBatch(batch.env_index, batch.episode, batch.step, actions))
@@ -248,16 +249,37 @@ def train_cartpole(agent: QApprox, num_envs: int, max_steps: int, check_every: i
 @pytest.mark.slow
 def test_q_approx_learns_cartpole_to_the_cap():
     agent = build_q_approx(CARTPOLE, QApproxConfig(seed=1))
-    untrained = greedy_returns(agent, 20, seed=7).mean()
+    untrained = greedy_returns(agent, 'CartPole-v1', 20, seed=7).mean()
     start = time.monotonic()
-    steps = train_cartpole(agent, num_envs=8, max_steps=80_000, check_every=2_000)
+    # Until 10 greedy episodes (on seeds apart from the evaluation's) all reach the cap.
+    steps = train(agent, 'CartPole-v1', 8, 80_000,
+                  solved=lambda: greedy_returns(agent, 'CartPole-v1', 10, seed=100).min() >= CAP)
     elapsed = time.monotonic() - start
-    returns = greedy_returns(agent, 20, seed=7)
+    returns = greedy_returns(agent, 'CartPole-v1', 20, seed=7)
     print(f'CartPole-v1 q_approx (scaled features, 64x64 MLP, Adam, replay 1000): {steps} env steps, '
           f'{agent.updates} gradient steps, {elapsed:.1f} s; greedy mean return over 20 episodes '
           f'{returns.mean():.1f} (min {returns.min():.0f}), untrained {untrained:.1f}')
     assert untrained < 100.0
     assert returns.mean() >= 0.95 * CAP
+
+
+@pytest.mark.slow
+def test_q_approx_linear_tile_coding_climbs_mountain_car():
+    # Sutton and Barto's example: linear Q over tile coding, SGD, greedy from an
+    # optimistic start (Q near 0, rewards -1), undiscounted. -200 is never reaching the goal.
+    config = QApproxConfig(features='tiles', hidden_layers=0, optimizer='sgd', learning_rate=0.05, gamma=1.0,
+                           epsilon_start=0.0, epsilon_end=0.0, batch_size=32, learning_starts=64, target_every=50)
+    agent = build_q_approx(EnvInfo(env='MountainCar-v0', num_envs=8, observation_size=2, num_actions=3), config)
+    untrained = greedy_returns(agent, 'MountainCar-v0', 20, seed=7)
+    start = time.monotonic()
+    train(agent, 'MountainCar-v0', 8, 30_000)
+    elapsed = time.monotonic() - start
+    returns = greedy_returns(agent, 'MountainCar-v0', 20, seed=7)
+    print(f'MountainCar-v0 q_approx (8x9x9 tiles, linear, SGD): 30000 env steps, {elapsed:.1f} s; '
+          f'greedy mean return over 20 episodes {returns.mean():.1f} (best {returns.max():.0f}), '
+          f'untrained {untrained.mean():.1f}')
+    assert untrained.max() == -200.0
+    assert returns.mean() > -160.0
 
 
 def test_q_approx_trains_on_cartpole_through_ros(launch, tmp_path):
