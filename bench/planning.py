@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -132,7 +133,8 @@ def main() -> None:
                      'repeats': args.repeats, 'seed': args.seed},
         'versions': {'python': platform.python_version(), 'numpy': np.__version__, 'scipy': scipy.__version__,
                      'pymdptoolbox': importlib.metadata.version('pymdptoolbox')},
-        'machine': {'processor': platform.machine(), 'note': '2 cores shared with other work'},
+        'machine': {'processor': platform.machine(), 'cpus': os.cpu_count(),
+                    'load_average_1_5_15_min': [round(load, 2) for load in os.getloadavg()]},
         'cases': cases,
     }
     args.output.parent.mkdir(parents=True, exist_ok=True)

@@ -117,12 +117,14 @@ class PolicySearch:
         if self.config.directions == 'random':
             return self.rng.normal(size=(self.pairs,) + self.theta.shape)
         coordinates = (self.updates * self.pairs + np.arange(self.pairs)) % self.parameters
-        return np.eye(self.parameters)[coordinates].reshape((self.pairs,) + self.theta.shape)
+        directions = np.zeros((self.pairs, self.parameters))
+        directions[np.arange(self.pairs), coordinates] = 1.0
+        return directions.reshape((self.pairs,) + self.theta.shape)
 
     def _row_theta(self, rows: int) -> np.ndarray:
         """theta for each row (env) of a batch: perturbed by its pair's direction and sign."""
         theta = np.broadcast_to(self.theta, (rows,) + self.theta.shape).copy()
-        envs = np.arange(rows) % max(self.num_envs, 1)
+        envs = np.arange(rows) % self.num_envs
         paired = envs < 2 * self.pairs
         sign = np.where(envs % 2 == 0, 1.0, -1.0)[paired]
         theta[paired] += self.config.perturbation * sign[:, None, None] * self.directions[envs[paired] // 2]
@@ -162,8 +164,6 @@ class PolicySearch:
 
     def _record(self, batch: Transitions, row: int) -> None:
         env, episode = int(batch.env_index[row]), int(batch.episode[row])
-        if env >= self.num_envs:
-            return
         current = self.current.get(env)
         if current is None or current.episode != episode:
             current = self.current[env] = Episode(episode)
