@@ -149,7 +149,8 @@ def summary_rows(summary: dict) -> list[tuple[str, str]]:
         ('training loss', _number(summary['train_loss'])),
         ('held-out loss', _number(summary['holdout_loss'])),
         ('behaviour mean return', _number(summary['behaviour_return'])),
-        ('FQE start value (held out)', _number(summary.get('fqe_start_value'))),
+        ('FQE start value (held out)', _number(summary.get('fqe_start_value'))
+         + (f' (coverage {summary["fqe_coverage"]:.3f})' if summary.get('fqe_coverage') is not None else '')),
     ]
     sim = summary.get('sim')
     if sim and sim['method'] == 'exact':
@@ -202,6 +203,7 @@ def train(dataset: Dataset, config: FittedQConfig, out: str | Path, *, progress:
     if len(held):
         fqe = fitted_q_evaluation(held, result.policy, config, dataset.num_actions, dataset.num_states)
         summary['fqe_start_value'] = fqe['fqe/start_value']
+        summary['fqe_coverage'] = fqe.get('fqe/coverage')
     summary['sim'] = sim_evaluation(agent, dataset.info, config.gamma, episodes, config.seed)
     metadata = {
         **agent.metadata(), 'steps': len(dataset.data), 'bags': dataset.sources,

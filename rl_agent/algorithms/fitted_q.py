@@ -600,7 +600,10 @@ def fitted_q_evaluation(data: Transitions, policy: Callable[[np.ndarray], np.nda
 
     The same regression as fitted Q, with the max replaced by the policy's
     own action, Q_k(s, a) <- r + gamma * Q_{k-1}(s', pi(s')); the estimate is
-    the mean of Q(s0, pi(s0)) over the episodes' first recorded states.
+    the mean of Q(s0, pi(s0)) over the episodes' first recorded states. With
+    a state index, ``fqe/coverage`` is the fraction of moves whose next
+    state's policy action the data also tried there: well below 1, the
+    estimate extrapolates.
     """
     inputs, actions = _Inputs.of(data), _actions(data)
     regressor = make_regressor(config, data.observation, actions, num_actions, num_states)
@@ -621,8 +624,14 @@ def fitted_q_evaluation(data: Transitions, policy: Callable[[np.ndarray], np.nda
             break
     starts = episode_starts(data)
     start_values = q.values(starts)[np.arange(len(starts)), policy(starts)]
-    return {'fqe/start_value': float(start_values.mean()), 'fqe/episodes': float(len(starts)),
-            'fqe/iterations': float(done), 'fqe/bellman_loss': _mse(error)}
+    report = {'fqe/start_value': float(start_values.mean()), 'fqe/episodes': float(len(starts)),
+              'fqe/iterations': float(done), 'fqe/bellman_loss': _mse(error)}
+    if num_states is not None:
+        # The estimate is only as good as the data's cover of the policy's own moves.
+        tried = np.zeros((len(inputs.unique), num_actions), dtype=bool)
+        tried[inputs.here, actions] = True
+        report['fqe/coverage'] = float(np.mean(tried[inputs.there, chosen] | data.terminated))
+    return report
 
 
 # Gathering data and Monte-Carlo evaluation in-process (the sim env, no ROS)
