@@ -180,7 +180,8 @@ def _ids(rows: np.ndarray, column: int, name: str, what: str, upper: int | None 
     if bad.any():
         row = int(np.argmax(bad))
         allowed = f'an integer in [0, {upper})' if upper is not None else 'a non-negative integer'
-        raise InvalidMessage(f'{what}: {name} is {float(values[row])!r} in row {row}, expected {allowed}')
+        raise InvalidMessage(f'{what}: {name} is {float(values[row])!r} in row {row}, expected {allowed}',
+                             kind=f'{name} invalid')
     return values.astype(np.int64)
 
 
@@ -189,7 +190,8 @@ def _flags(rows: np.ndarray, column: int, name: str, what: str) -> np.ndarray:
     bad = (values != 0.0) & (values != 1.0)
     if bad.any():
         row = int(np.argmax(bad))
-        raise InvalidMessage(f'{what}: {name} is {float(values[row])!r} in row {row}, expected 0 or 1')
+        raise InvalidMessage(f'{what}: {name} is {float(values[row])!r} in row {row}, expected 0 or 1',
+                             kind=f'{name} not a flag')
     return values == 1.0
 
 
@@ -197,7 +199,8 @@ def _check_finite(values: np.ndarray, name: str, what: str) -> None:
     bad = ~np.isfinite(values)
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
-        raise InvalidMessage(f'{what}: {name} in row {row} is {float(values[bad][0])!r}, expected a finite number')
+        raise InvalidMessage(f'{what}: {name} in row {row} is {float(values[bad][0])!r}, expected a finite number',
+                             kind=f'{name} not finite')
 
 
 def _check_actions(action: np.ndarray, num_actions: int | None, name: str, what: str) -> None:
@@ -208,7 +211,8 @@ def _check_actions(action: np.ndarray, num_actions: int | None, name: str, what:
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
         raise InvalidMessage(
-            f'{what}: {name} in row {row} is {float(action[bad][0])!r}, expected an integer in [0, {num_actions})'
+            f'{what}: {name} in row {row} is {float(action[bad][0])!r}, expected an integer in [0, {num_actions})',
+            kind=f'{name} out of range',
         )
 
 
@@ -387,7 +391,7 @@ def decode_env_info(msg: String) -> EnvInfo:
         fields = json.loads(msg.data)
         return EnvInfo(**fields)
     except (json.JSONDecodeError, TypeError) as error:
-        raise InvalidMessage(f'env_info message: {error}: {msg.data[:200]!r}') from None
+        raise InvalidMessage(f'env_info message: {error}: {msg.data[:200]!r}', kind='env_info not an EnvInfo') from None
 
 
 BATCH_REQUEST_COLUMNS = ('client', 'request', 'batch_size')

@@ -19,7 +19,23 @@ class ConfigError(RlError, ValueError):
 
 
 class InvalidMessage(RlError, ValueError):
-    """A ROS message does not follow the documented layout."""
+    """A ROS message does not follow the documented layout.
+
+    ``kind`` names the fault (``reward non-finite``, ``action out of range``,
+    ``layout`` ...), so a node can warn once per kind and count the rest;
+    without one given, it is the field the message starts with.
+    """
+
+    def __init__(self, message: str, kind: str | None = None) -> None:
+        super().__init__(message)
+        self._kind = kind
+
+    @property
+    def kind(self) -> str:
+        if self._kind:
+            return self._kind
+        detail = str(self).split(': ', 1)[-1]
+        return detail.split(' ', 1)[0]
 
 
 class BagError(RlError):

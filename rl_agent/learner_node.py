@@ -23,6 +23,7 @@ from std_msgs.msg import Float64MultiArray, String
 
 from msg_bridge.codec import ActionBatch, EnvInfo, decode_env_info, decode_ground_truth, decode_step, encode_action
 from msg_bridge.config import option, validate
+from msg_bridge.drops import DropCounter
 from msg_bridge.errors import ConfigError, InvalidMessage
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
@@ -72,7 +73,7 @@ class LearnerNode(Node):
         self.stats = EpisodeStats()
         self.done = False
         self.finished = False  # read by run_node: set once done with exit_when_done
-        self.invalid_steps = 0
+        self.drops = DropCounter()
         self.saved_at = 0
         self.started = time.monotonic()
         self.first_step: float | None = None
@@ -92,8 +93,16 @@ class LearnerNode(Node):
     def training(self) -> bool:
         return self.config.mode == 'train' and not self.done
 
+    def warn_once(self, topic: str, kind: str, text: str, count: int = 1) -> None:
+        if self.drops.drop(topic, kind, count):
+            self.get_logger().warning(f'{text} (counting from now on)')
+
     def on_env_info(self, msg: String) -> None:
-        info = decode_env_info(msg)
+        try:
+            info = decode_env_info(msg)
+        except InvalidMessage as error:
+            self.warn_once(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
+            return
         if self.info is not None:
             if not info.same_problem(self.info):
                 self.get_logger().warning(f'ignored an env node serving another problem: {info}')
@@ -125,9 +134,7 @@ class LearnerNode(Node):
         try:
             batch = decode_step(msg, num_envs=self.env_limit, num_actions=self.info.num_actions)
         except InvalidMessage as error:
-            self.invalid_steps += 1
-            self.get_logger().warning(f'dropped step message ({self.invalid_steps} so far): {error}',
-                                      throttle_duration_sec=5.0)
+            self.warn_once(STEP_TOPIC, error.kind, f'dropped a step message: {error}')
             return
         if self.first_step is None:
             self.first_step = time.monotonic()
@@ -165,7 +172,7 @@ class LearnerNode(Node):
         try:
             truth = decode_ground_truth(msg, num_envs=self.env_limit)
         except InvalidMessage as error:
-            self.get_logger().warning(f'dropped ground truth message: {error}', throttle_duration_sec=5.0)
+            self.warn_once(GROUND_TRUTH_TOPIC, error.kind, f'dropped a ground truth message: {error}')
             return
         self.regret_sum += float(truth.regret.sum())
         self.regret_pulls += len(truth)
@@ -229,6 +236,8 @@ class LearnerNode(Node):
         if not self.done:
             self.save()
         self.log_progress()
+        repeated = self.builder.repeated if self.builder else 0
+        self.get_logger().info(f'stopping: {repeated} repeated steps ignored; dropped: {self.drops.summary()}')
         if self.replay is not None:
             self.get_logger().info(f'replay: learned from {self.replay.received} of {self.replay.count} '
                                    f'requested mini-batches of {self.config.replay_batch_size}')

@@ -25,6 +25,7 @@ from std_srvs.srv import Trigger
 
 from msg_bridge.codec import EnvInfo, GroundTruthBatch, decode_action, encode_env_info, encode_ground_truth, encode_step
 from msg_bridge.config import option, validate
+from msg_bridge.drops import DropCounter
 from msg_bridge.errors import ConfigError, InvalidMessage
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
@@ -77,7 +78,7 @@ class EnvSimNode(Node):
             num_actions=env.num_actions, num_states=env.num_states,
             max_episode_steps=env.max_episode_steps, seed=config.seed, options=config.options(),
         )
-        self.invalid_actions = 0
+        self.drops = DropCounter()
         self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos(config.qos_depth))
         self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
         self.ground_truth_publisher = None
@@ -102,14 +103,24 @@ class EnvSimNode(Node):
         try:
             actions = decode_action(msg, num_actions=self.info.num_actions)
         except InvalidMessage as error:
-            self.invalid_actions += 1
-            self.get_logger().warning(f'dropped action message ({self.invalid_actions} so far): {error}',
-                                      throttle_duration_sec=5.0)
+            if self.drops.drop(ACTION_TOPIC, error.kind):
+                self.get_logger().warning(f'dropped an action message: {error} (counting from now on)')
             return
+        stats = self.session.stats
+        before = (stats.stale_actions, stats.duplicate_actions)
         batch = self.session.offer(actions)
+        self.count_ignored_rows(stats.stale_actions - before[0], stats.duplicate_actions - before[1])
         if batch is not None:
             self.publish_ground_truth(batch)
             self.publish(batch)
+
+    def count_ignored_rows(self, stale: int, duplicate: int) -> None:
+        if stale and self.drops.drop(ACTION_TOPIC, 'stale', stale):
+            self.get_logger().warning('ignored action rows answering a step that is not current (stale); '
+                                      'counting from now on')
+        if duplicate and self.drops.drop(ACTION_TOPIC, 'duplicate', duplicate):
+            self.get_logger().warning('ignored a second answer to the same step (is a second learner running?); '
+                                      'counting from now on')
 
     def publish_ground_truth(self, batch) -> None:
         """The expected regret of the pulls that led to ``batch``, sent just before it."""
@@ -139,9 +150,8 @@ class EnvSimNode(Node):
     def close(self) -> None:
         stats = self.session.stats
         self.get_logger().info(
-            f'stopping: {stats.steps} steps, {stats.episodes} episodes, {stats.stale_actions} stale, '
-            f'{stats.duplicate_actions} duplicate, {stats.foreign_actions} other nodes\' action rows '
-            f'and {self.invalid_actions} invalid action messages'
+            f'stopping: {stats.steps} steps, {stats.episodes} episodes, {stats.foreign_actions} action rows '
+            f'for other env nodes; dropped: {self.drops.summary()}'
         )
 
 

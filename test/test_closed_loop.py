@@ -44,7 +44,7 @@ def test_closed_loop_frozenlake_reaches_95_percent_of_optimal(launch, tmp_path):
           f'ratio {learned / optimal:.3f}, {metadata["steps"]} steps')
     assert learned >= 0.95 * optimal
     assert metadata['env']['env'] == 'FrozenLake-v1'
-    assert 'stopping:' in env_node.output() and '0 stale' in env_node.output()
+    assert 'dropped: nothing' in env_node.output()
 
 
 def test_closed_loop_hallway_goes_right_from_state_0(launch, tmp_path):

@@ -54,4 +54,4 @@ def test_env_sim_steps_when_every_env_is_answered_and_ignores_stale_answers(laun
     assert moved.observation[:, 0].tolist() == [1.0, 1.0]
     assert moved.action[:, 0].tolist() == [1.0, 1.0]
     env.interrupt()
-    assert '2 stale, 0 duplicate, 0 other' in env.output()
+    assert 'dropped: 2 stale on /rl/action' in env.output()
