@@ -204,6 +204,8 @@ def test_q_approx_config_refuses_bad_values():
         QApproxConfig(hidden_units=0)
     with pytest.raises(ConfigError, match='learning_rate'):
         QApproxConfig(learning_rate=-1.0)
+    with pytest.raises(ConfigError, match='learning_starts = 500.*replay_capacity = 100'):
+        QApproxConfig(replay_capacity=100)
     with pytest.raises(ConfigError, match='one_hot'):
         build_q_approx(CARTPOLE, QApproxConfig(features='one_hot'))
     assert ALGORITHMS['q_approx'].config is QApproxConfig

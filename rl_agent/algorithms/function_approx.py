@@ -60,6 +60,9 @@ class QApproxConfig:
 
     def __post_init__(self) -> None:
         validate(self)
+        if self.learning_starts > self.replay_capacity:
+            raise ConfigError(f'parameter learning_starts = {self.learning_starts}: the replay window holds only '
+                              f'replay_capacity = {self.replay_capacity}, so learning would never start')
 
 
 def bellman_target(reward: np.ndarray, terminated: np.ndarray, next_q_target: np.ndarray, gamma: float,
