@@ -9,6 +9,8 @@ EXECUTABLES = {
     'player': 'msg_bridge.player_node:main',
     'bag': 'msg_bridge.bag_cli:main',
     'fitted_q': 'rl_agent.fitted_q:main',
+    'robot_sim': 'rl_env_sim.robot_sim:main',
+    'spec_policy': 'rl_agent.spec_policy_node:main',
 }
 
 setup(
