@@ -91,6 +91,25 @@ def load_dataset(paths: list[str], topic: str = bag.STEP_TOPIC) -> Dataset:
     return Dataset(merged, info, num_actions, num_states, [str(path) for path in paths])
 
 
+def load_spec_dataset(paths: list[str], spec_path: str) -> Dataset:
+    """The transitions a dataset spec (``msg_bridge.dataset_spec``) makes of every bag, merged.
+
+    :raises ConfigError: an invalid spec, or one whose action is continuous (fitted Q needs bins).
+    :raises BagError: spec paths a bag lacks, or a bag that gives no transitions.
+    """
+    from msg_bridge import dataset_spec
+
+    spec = dataset_spec.load_spec(spec_path)
+    if spec.num_actions is None:
+        raise ConfigError(f'{spec_path}: action is continuous; fitted_q needs action.bins')
+    parts = []
+    for path in paths:
+        data = dataset_spec.transitions(spec, path)
+        check_transitions(data, f'{path} ({spec_path})', spec.num_actions)
+        parts.append((str(path), data))
+    return Dataset(merge_datasets(parts), None, spec.num_actions, None, [str(path) for path in paths])
+
+
 # Reports
 
 
@@ -322,6 +341,8 @@ def _parser() -> argparse.ArgumentParser:
     train_parser.add_argument('bags', nargs='+', help='bag directories (or .mcap files) with /rl/step')
     train_parser.add_argument('--out', required=True, help='directory for policy.npz/.json, loss.png, summary.json')
     train_parser.add_argument('--topic', default=bag.STEP_TOPIC, help='step topic (default %(default)s)')
+    train_parser.add_argument('--spec', help='dataset spec YAML: read the bags\' own topics through it '
+                              '(msg_bridge.dataset_spec) instead of the step topic')
     train_parser.add_argument('--episodes', type=int, default=200, help='greedy episodes on the sim env '
                               'when it has no known model (default %(default)s)')
     train_parser.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -350,7 +371,10 @@ def _config(options: argparse.Namespace) -> FittedQConfig:
 def _run(options: argparse.Namespace) -> None:
     if options.command == 'train':
         config = _config(options)
-        dataset = load_dataset(options.bags, options.topic)
+        if options.spec:
+            dataset = load_spec_dataset(options.bags, options.spec)
+        else:
+            dataset = load_dataset(options.bags, options.topic)
         summary = train(dataset, config, options.out, progress=not options.no_progress,
                         episodes=options.episodes)
         print(f'fitted_q train: {", ".join(dataset.sources)} -> {options.out}')
