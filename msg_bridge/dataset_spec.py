@@ -48,7 +48,8 @@ __all__ = [
     'message_types',
     'resolve',
     'extract',
-    'row_values',
+    'live_observation',
+    'fill_command',
     'transitions',
 ]
 
@@ -244,18 +245,28 @@ def _getter(path: FieldPath) -> Callable[[Any], Any]:
     return get
 
 
-def row_values(paths: list[FieldPath], widths: list[int], messages: dict[str, Any]) -> np.ndarray:
-    """The numbers of ``paths`` in the latest message of each topic (live use), concatenated.
+def live_observation(spec: Spec, messages: dict[str, Any]) -> np.ndarray:
+    """The (1, D) observation of the latest message of each topic (live rclpy messages, same paths).
 
-    :raises BagError: when a sequence is shorter than a path's slice.
+    :raises BagError: when a message is too short for a path's index or slice.
     """
-    parts = []
-    for path, width in zip(paths, widths):
-        value = np.asarray(_getter(path)(messages[path.topic]), dtype=np.float64).reshape(-1)
-        if value.size != width:
-            raise BagError(f'{path}: gave {value.size} numbers, expected {width}')
-        parts.append(value)
-    return np.concatenate(parts) if parts else np.empty(0)
+    columns = {}
+    for name in spec.observed_names():
+        path = spec.paths[name]
+        value = np.asarray(_numbers(_getter(path), messages[path.topic], None, path, 0), dtype=np.float64)
+        columns[name] = value.reshape(1, -1)[:, 0] if value.size == 1 else value.reshape(1, -1)
+    return spec.observe(columns)
+
+
+def fill_command(spec: Spec, message: Any, value: float) -> Any:
+    """Set the spec's action field (and its ``fixed`` fields) on a command message; returns it."""
+    for text, number in [*spec.fixed.items(), ('.'.join(map(str, spec.action.steps)), value)]:
+        *parents, leaf = text.split('.')
+        target = message
+        for name in parents:
+            target = getattr(target, name)
+        setattr(target, leaf, float(number))
+    return message
 
 
 # Safe expressions
@@ -393,6 +404,10 @@ class Spec:
     def action_index(self, values: np.ndarray) -> np.ndarray:
         """The discrete action of each command value: the index of the nearest bin centre."""
         return np.abs(values.reshape(-1, 1) - self.bins[None, :]).argmin(axis=1)
+
+    def observed_names(self) -> list[str]:
+        """The fields and the observation paths: every column an observation can be made of."""
+        return list(self.fields) + [column.name for column in self.observation if column.path is not None]
 
     def named(self, columns: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The held field columns plus every observation expression, evaluated in order."""
@@ -632,12 +647,12 @@ def _where(spec: Spec, name: str) -> str:
     return f'fields.{name}' if name in spec.fields else f'observation {name}'
 
 
-def _numbers(getter: Callable, message: Any, width: int, path: FieldPath, log_time: int):
+def _numbers(getter: Callable, message: Any, width: int | None, path: FieldPath, log_time: int):
     try:
         value = getter(message)
     except IndexError:
         raise BagError(f'{path}: the message at log time {log_time} ns is too short for the index') from None
-    if width == 1 and not hasattr(value, '__len__'):
+    if width is None or (width == 1 and not hasattr(value, '__len__')):
         return value
     if len(value) != width:
         raise BagError(f'{path}: the message at log time {log_time} ns has {len(value)} values '
@@ -683,7 +698,7 @@ def _episode_labels(spec: Spec, series: dict[str, Series], stamps: dict[str, np.
     if spec.episode_topic is not None:
         return np.searchsorted(stamps[spec.episode_topic], at, side='right'), usable
     if spec.episode_gap is not None:
-        sensed = {spec.action.topic} | {spec.paths[name].topic for name in _observed_names(spec)}
+        sensed = {spec.action.topic} | {spec.paths[name].topic for name in spec.observed_names()}
         observed = np.unique(np.concatenate([stamps[topic] for topic in sorted(sensed)]))
         gap = int(spec.episode_gap * 1e9)
         index = np.searchsorted(observed, at, side='right') - 1
@@ -693,15 +708,10 @@ def _episode_labels(spec: Spec, series: dict[str, Series], stamps: dict[str, np.
     return np.zeros(len(at), dtype=np.int64), usable
 
 
-def _observed_names(spec: Spec) -> list[str]:
-    """The fields and the observation paths: every column an observation can be made of."""
-    return list(spec.fields) + [column.name for column in spec.observation if column.path is not None]
-
-
 def _named_columns(spec: Spec, series: dict[str, Series], at: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Every field and observation path held at the sample times, and where all of them exist."""
     columns, usable = {}, np.ones(len(at), dtype=bool)
-    for name in _observed_names(spec):
+    for name in spec.observed_names():
         values, present = _hold(series[name], at)
         columns[name] = values[:, 0] if values.shape[1] == 1 else values
         usable &= present

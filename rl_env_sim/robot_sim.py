@@ -1,0 +1,111 @@
+"""The robot_sim node: a differential-drive robot on ordinary robot topics, for the dataset-spec example.
+
+Unlike env_sim it speaks no ros2_rl layout: it takes ``geometry_msgs/Twist``
+on ``/cmd_vel`` (the latest command is held, as a motor driver does) and, on
+a timer, steps ``rl_env_sim.envs.diff_drive`` and publishes, in this order,
+``/robot/status`` (``std_msgs/Float64MultiArray``: episode, step, reward,
+terminated, truncated of the step just taken), ``/goal``
+(``geometry_msgs/PointStamped``) and ``/odom`` (``nav_msgs/Odometry``). A
+driver that answers each odometry message therefore answers a state whose
+status and goal are already out. A new episode starts on the tick after
+one ends. Each finished episode is logged with its return, which is how the
+worked example compares policies. ``rate`` may run robot time faster than
+wall time (``dt`` seconds of robot time per tick).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from geometry_msgs.msg import PointStamped, Twist
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from msg_bridge.config import option, validate
+from msg_bridge.node_main import run_node
+from msg_bridge.params import declare_config
+from msg_bridge.topics import stream_qos
+from rl_env_sim.envs.diff_drive import DiffDrive, DiffDriveConfig, DriveStep
+
+__all__ = ['RobotSimConfig', 'RobotSimNode', 'main']
+
+
+@dataclass
+class RobotSimConfig:
+    rate: float = option(50.0, 'steps per second of wall time', low=0.1, high=10_000.0)
+    frame_id: str = option('odom', 'frame of the odometry and the goal')
+    max_episodes: int = option(0, 'exit after this many finished episodes (0: never)', low=0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+class RobotSimNode(Node):
+    def __init__(self) -> None:
+        super().__init__('robot_sim')
+        self.config = declare_config(self, RobotSimConfig)
+        self.robot = DiffDrive(declare_config(self, DiffDriveConfig))
+        self.command = Twist()
+        self.episode = 0
+        self.episode_return = 0.0
+        self.ended = False
+        self.finished = False  # read by run_node
+        self.robot.reset()
+        self.status_publisher = self.create_publisher(Float64MultiArray, '/robot/status', stream_qos())
+        self.goal_publisher = self.create_publisher(PointStamped, '/goal', stream_qos())
+        self.odom_publisher = self.create_publisher(Odometry, '/odom', stream_qos())
+        self.create_subscription(Twist, '/cmd_vel', self.on_command, stream_qos())
+        self.create_timer(1.0 / self.config.rate, self.tick)
+
+    def on_command(self, msg: Twist) -> None:
+        self.command = msg
+
+    def tick(self) -> None:
+        if self.ended:
+            self.robot.reset()
+            self.episode += 1
+            self.episode_return, self.ended = 0.0, False
+            outcome = DriveStep(0.0, False, False)
+        else:
+            outcome = self.robot.step(self.command.linear.x, self.command.angular.z)
+            self.episode_return += outcome.reward
+        self.publish(outcome)
+        if outcome.terminated or outcome.truncated:
+            self.end_episode(outcome)
+
+    def end_episode(self, outcome: DriveStep) -> None:
+        self.ended = True
+        how = 'terminated' if outcome.terminated else 'truncated'
+        self.get_logger().info(f'episode {self.episode} return {self.episode_return:.4f} '
+                               f'steps {self.robot.steps} {how}')
+        if self.config.max_episodes and self.episode + 1 >= self.config.max_episodes:
+            self.finished = True
+
+    def publish(self, outcome: DriveStep) -> None:
+        robot, stamp = self.robot, self.get_clock().now().to_msg()
+        status = Float64MultiArray()
+        status.data = [float(self.episode), float(robot.steps), outcome.reward,
+                       float(outcome.terminated), float(outcome.truncated)]
+        self.status_publisher.publish(status)
+        goal = PointStamped()
+        goal.header.stamp, goal.header.frame_id = stamp, self.config.frame_id
+        goal.point.x, goal.point.y = robot.goal
+        self.goal_publisher.publish(goal)
+        odom = Odometry()
+        odom.header.stamp, odom.header.frame_id = stamp, self.config.frame_id
+        odom.child_frame_id = 'base_link'
+        odom.pose.pose.position.x, odom.pose.pose.position.y = robot.x, robot.y
+        odom.pose.pose.orientation.z = math.sin(robot.heading / 2.0)
+        odom.pose.pose.orientation.w = math.cos(robot.heading / 2.0)
+        odom.twist.twist = self.command
+        self.odom_publisher.publish(odom)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(RobotSimNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

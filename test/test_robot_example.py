@@ -1,0 +1,76 @@
+"""The dataset-spec worked example: record a robot through ROS, fit offline, serve the policy back."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from msg_bridge.dataset_spec import load_spec, transitions
+from rl_agent.fitted_q import main as fitted_q
+from rl_agent.processes import wait_until
+from rl_env_sim.envs.diff_drive import DiffDrive, DiffDriveConfig, heuristic_turn
+
+SPEC = Path(__file__).parent.parent / 'examples' / 'robot_spec.yaml'
+EPISODE = re.compile(r'episode (\d+) return (-?[\d.]+) steps (\d+) (terminated|truncated)')
+
+
+def _returns(output: str, after: int = -1) -> list[float]:
+    return [float(m.group(2)) for m in EPISODE.finditer(output) if int(m.group(1)) > after]
+
+
+def _mean_return(config: DiffDriveConfig, turn, episodes: int) -> float:
+    robot, total = DiffDrive(config), []
+    for _ in range(episodes):
+        robot.reset()
+        value, ended = 0.0, False
+        while not ended:
+            step = robot.step(0.5, turn(robot))
+            value, ended = value + step.reward, step.terminated or step.truncated
+        total.append(value)
+    return float(np.mean(total))
+
+
+def test_diff_drive_heuristic_reaches_goals_random_turns_do_not():
+    config = DiffDriveConfig(seed=3)
+    rng = np.random.default_rng(0)
+    heuristic = _mean_return(config, heuristic_turn, 50)
+    random = _mean_return(config, lambda robot: float(rng.choice([-2.0, 0.0, 2.0])), 50)
+    assert heuristic > 1.5 and random < 0.8, (heuristic, random)
+
+
+def _drive(launch, parameters: dict, episodes: int, extra_nodes=()) -> list[float]:
+    """Run robot_sim under spec_policy until ``episodes`` more episodes finish; their returns."""
+    sim = launch('robot_sim', {'rate': 100.0, **parameters.pop('sim', {})})
+    driver = launch('spec_policy', {'spec': str(SPEC), **parameters})
+    driver.wait_for(r'connected', timeout=20)
+    for node, pattern in extra_nodes:
+        node.wait_for(pattern, timeout=20)
+    sim.wait_for(EPISODE.pattern, timeout=20)
+    first = max(int(m.group(1)) for m in EPISODE.finditer(sim.output()))
+    wait_until(lambda: len(_returns(sim.output(), first)) >= episodes, timeout=60, what=f'{episodes} episodes')
+    returns = _returns(sim.output(), first)
+    driver.interrupt(timeout=5)
+    sim.interrupt(timeout=5)
+    return returns
+
+
+@pytest.mark.slow
+def test_robot_example_fitted_policy_beats_behaviour(launch, tmp_path):
+    bag = tmp_path / 'robot_bag'
+    recorder = launch('recorder', {'output': str(bag), 'regex': '^/(odom|goal|robot/status|cmd_vel)$',
+                                   'compression': 'none'})
+    behaviour = _drive(launch, {'seed': 1, 'sim': {'seed': 1}}, 40,
+                       [(recorder, r'subscribed to /cmd_vel'), (recorder, r'subscribed to /odom')])
+    recorder.interrupt(timeout=10)
+    data = transitions(load_spec(SPEC), bag)
+    assert len(data) > 500 and data.terminated.any()
+    out = tmp_path / 'fitted'
+    assert fitted_q(['train', str(bag), '--spec', str(SPEC), '--out', str(out), '--regressor', 'extra_trees',
+                     '--iterations', '30', '--trees', '20', '--gamma', '0.95', '--no-progress']) == 0
+    fitted = _drive(launch, {'policy_path': str(out), 'sim': {'seed': 2}}, 20)
+    print(f'behaviour mean return {np.mean(behaviour):.3f} over {len(behaviour)} episodes, '
+          f'fitted {np.mean(fitted):.3f} over {len(fitted)}; {len(data)} transitions')
+    assert np.mean(fitted) > np.mean(behaviour) + 0.5
