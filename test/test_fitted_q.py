@@ -62,6 +62,19 @@ def test_fitted_q_tabular_frozen_lake_near_optimal():
     assert estimate['fqe/start_value'] == pytest.approx(fitted, rel=0.15)
 
 
+def test_fitted_q_tabular_from_greedy_data_keeps_the_tried_actions():
+    # Data of the optimal policy try one action per state; an untried action must not win a tie.
+    env = make_env('FrozenLake-v1', 16)
+    model = env.model
+    optimal = value_iteration(model.transition_matrix(), model.expected_reward(), 0.99).q_values
+    rows = collect_rows(env, lambda observation: np.argmax(optimal[observation[:, 0].astype(np.int64)], axis=1),
+                        300, seed=2)
+    data = pair_rows(rows, 1)
+    result = fitted_q_iteration(data, FittedQConfig(gamma=0.99, iterations=2000), env.num_actions, env.num_states)
+    fitted, best = exact_values(env, result, 0.99)
+    assert fitted >= 0.99 * best
+
+
 def test_fitted_q_tabular_cliff_walking_optimal():
     data, env = random_data('CliffWalking-v1', 32, 800)
     result = fitted_q_iteration(data, FittedQConfig(gamma=0.99, iterations=500), env.num_actions, env.num_states)
@@ -119,7 +132,7 @@ def test_fitted_q_patience_keeps_best_holdout_iteration():
     config = FittedQConfig(regressor='tabular', iterations=300, patience=3, tolerance=0.0)
     result = fitted_q_iteration(data, config, env.num_actions, env.num_states)
     assert result.stopped == 'patience'
-    losses = [record.holdout_loss for record in result.history]
+    losses = [record.holdout_relative for record in result.history]
     assert result.best_iteration == int(np.argmin(losses)) + 1
     assert len(result.history) == result.best_iteration + 3
 

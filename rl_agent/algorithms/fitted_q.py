@@ -52,6 +52,7 @@ __all__ = [
 
 REGRESSORS = ('tabular', 'linear', 'extra_trees', 'neural')
 SMALL_BATCH = 256
+UNTRIED_MARGIN = 1e-9
 
 
 @dataclass
@@ -60,8 +61,8 @@ class FittedQConfig:
     gamma: float = option(0.99, 'discount factor', low=0.0, high=1.0)
     iterations: int = option(100, 'most fitted-Q iterations', low=1, high=1_000_000)
     tolerance: float = option(1e-6, 'stop once no fitted Q(s, a) moves by more than this', low=0.0)
-    patience: int = option(0, 'stop once the held-out loss has not improved for this many iterations '
-                              '(0: never); the best iteration is kept', low=0)
+    patience: int = option(0, 'stop once the held-out loss relative to the held-out targets\' variance '
+                              'has not improved for this many iterations (0: never); the best is kept', low=0)
     holdout: float = option(0.2, 'fraction of the episodes held out for validation', low=0.0, high=0.9)
     seed: int = option(0, 'seed of the episode split and of the regressors', low=0)
     trees: int = option(50, 'extra_trees: trees per action', low=1, high=10_000)
@@ -268,8 +269,8 @@ def q_function(kind: str, arrays: dict[str, np.ndarray]) -> QFunction:
 class TabularRegressor:
     """The exact table: Q(s, a) is the mean target of the samples of (s, a).
 
-    An (s, a) never tried gets the lowest value of its state, so neither the
-    max of the backup nor the greedy choice favours an untried action;
+    An (s, a) never tried gets just below the lowest value of its state, so
+    neither the max of the backup nor the greedy choice picks an untried action;
     states never seen as a start of a move get 0.
     """
 
@@ -285,7 +286,8 @@ class TabularRegressor:
         q_values = np.bincount(self.index, weights=target, minlength=size).reshape(self.shape) / self.counts
         lowest = np.where(self.tried, q_values, np.inf).min(axis=1, keepdims=True)
         lowest = np.where(np.isfinite(lowest), lowest, 0.0)
-        return TableQ(np.where(self.tried, q_values, lowest))
+        below = lowest - UNTRIED_MARGIN * (1.0 + np.abs(lowest))  # strictly: a tie would go to action 0
+        return TableQ(np.where(self.tried, q_values, below))
 
 
 class LinearRegressor:
@@ -491,6 +493,9 @@ class IterationRecord:
     iteration: int
     train_loss: float
     holdout_loss: float
+    holdout_relative: float
+    """held-out loss over the variance of the held-out targets: scale-free, unlike the loss,
+    which grows with Q; early stopping watches it"""
     change: float
     seconds: float
 
@@ -518,6 +523,13 @@ def row_max(values: np.ndarray) -> np.ndarray:
 
 def _mse(error: np.ndarray) -> float:
     return float(np.mean(error**2)) if len(error) else math.nan
+
+
+def _relative(error: np.ndarray, target: np.ndarray) -> float:
+    if not len(error):
+        return math.nan
+    spread = float(np.var(target))
+    return _mse(error) / spread if spread > 0 else _mse(error)
 
 
 def _actions(data: Transitions) -> np.ndarray:
@@ -553,7 +565,8 @@ def fitted_q_iteration(data: Transitions, config: FittedQConfig, num_actions: in
     ``train_loss`` and ``holdout_loss`` are the mean squared Bellman error of
     Q_k against the backup of Q_{k-1}, on each part. Stops after
     ``iterations``, when Q moves by less than ``tolerance``, or when the
-    held-out loss stalls for ``patience`` iterations (then the best is kept).
+    relative held-out loss stalls for ``patience`` iterations (then the best
+    is kept).
 
     :param progress: called with each iteration's record (a progress bar).
     """
@@ -576,12 +589,12 @@ def fitted_q_iteration(data: Transitions, config: FittedQConfig, num_actions: in
         error = target - fitted
         change = float(np.max(np.abs(fitted[:split] - previous))) if split else 0.0
         previous = fitted[:split]
-        record = IterationRecord(iteration, _mse(error[:split]), _mse(error[split:]), change,
-                                 time.perf_counter() - started)
+        record = IterationRecord(iteration, _mse(error[:split]), _mse(error[split:]),
+                                 _relative(error[split:], target[split:]), change, time.perf_counter() - started)
         history.append(record)
         if progress is not None:
             progress(record)
-        score = record.holdout_loss if split < len(ordered) else record.train_loss
+        score = record.holdout_relative if split < len(ordered) else record.train_loss
         if score < best_loss:
             best, best_loss = (q, iteration), score
         if change < config.tolerance:
