@@ -19,8 +19,9 @@ each raise an error naming what is wrong. Expressions are parsed with
 ``ast`` and only arithmetic, comparisons, numbers, names and a few numpy
 functions are allowed: nothing is ever evaluated as Python. Field extraction
 works the same on messages decoded from a bag (``mcap_ros2``) and on live
-rclpy messages (``row_values``), so a node can serve a policy fitted from a
-spec on the live topics. No ROS import.
+rclpy messages (``live_observation``), so a node can serve a policy fitted from a
+spec on the live topics. Bags are read fast: fields are gathered from the
+CDR bytes of all messages of one layout at once with numpy. No ROS import.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from msg_bridge.bag_mcap import gather
 from msg_bridge.errors import BagError, ConfigError
 from msg_bridge.transitions import Transitions
 
@@ -614,6 +616,11 @@ class Series:
 def extract(spec: Spec, reader) -> tuple[dict[str, Series], dict[str, np.ndarray]]:
     """Series of every field path of the spec, and the message times of every topic it names.
 
+    Each topic's messages are read as bytes in one pass; their fields are
+    picked by the numpy fast path (``_cdr_columns``) and, for what it cannot
+    take (big-endian or XCDR2 encodings, wide strings), decoded one by one
+    with ``mcap_ros2`` from the bag's schema.
+
     :raises BagError: for paths the bag's types do not have, and sequences shorter than a slice.
     """
     types = message_types(reader)
@@ -621,20 +628,166 @@ def extract(spec: Spec, reader) -> tuple[dict[str, Series], dict[str, np.ndarray
     if spec.episode_topic is not None and spec.episode_topic not in types:
         listing = ', '.join(sorted(types)) or 'none'
         raise BagError(f'{spec.source}: episodes.topic: the bag has no topic {spec.episode_topic} (topics: {listing})')
-    by_topic: dict[str, list[str]] = {}
-    for name, path in spec.paths.items():
-        by_topic.setdefault(path.topic, []).append(name)
-    getters = {name: _getter(path) for name, path in spec.paths.items()}
-    times: dict[str, list[int]] = {topic: [] for topic in spec.topics | {spec.episode_topic} - {None}}
-    values: dict[str, list] = {name: [] for name in spec.paths}
-    for message, decoded in reader.decoded(sorted(times)):
+    topics = spec.topics | {spec.episode_topic} - {None}
+    times: dict[str, list[int]] = {topic: [] for topic in topics}
+    payloads: dict[str, list[bytes]] = {topic: [] for topic in topics}
+    for message in reader.messages(sorted(topics)):
         times[message.topic].append(message.log_time)
-        for name in by_topic.get(message.topic, ()):
-            values[name].append(_numbers(getters[name], decoded, widths[name], spec.paths[name], message.log_time))
+        payloads[message.topic].append(message.data)
     stamps = {topic: np.array(found, dtype=np.int64) for topic, found in times.items()}
-    series = {name: Series(stamps[path.topic], np.array(values[name], dtype=np.float64).reshape(-1, widths[name]))
-              for name, path in spec.paths.items()}
+    series = {}
+    for topic in spec.topics:
+        names = [name for name, path in spec.paths.items() if path.topic == topic]
+        paths = {name: (spec.paths[name], widths[name]) for name in names}
+        try:
+            columns = _cdr_columns(payloads[topic], stamps[topic], types[topic], paths)
+        except _Unsupported:
+            columns = _decoded_columns(payloads[topic], stamps[topic], reader, topic, paths)
+        series.update({name: Series(stamps[topic], columns[name]) for name in names})
     return series, stamps
+
+
+def _decoded_columns(payloads: list[bytes], stamps: np.ndarray, reader, topic: str,
+                     paths: dict[str, tuple[FieldPath, int]]) -> dict[str, np.ndarray]:
+    """The slow path: decode each message with ``mcap_ros2`` and pick the fields in Python."""
+    from mcap_ros2.decoder import DecoderFactory
+
+    schema = next(file.schemas[channel.schema_id] for file in reader.files for channel in file.channels.values()
+                  if channel.topic == topic)
+    decode = DecoderFactory().decoder_for('cdr', schema)
+    getters = {name: _getter(path) for name, (path, _) in paths.items()}
+    values: dict[str, list] = {name: [] for name in paths}
+    for data, log_time in zip(payloads, stamps.tolist()):
+        decoded = decode(data)
+        for name, (path, width) in paths.items():
+            values[name].append(_numbers(getters[name], decoded, width, path, log_time))
+    return {name: np.array(values[name], dtype=np.float64).reshape(-1, paths[name][1]) for name in paths}
+
+
+# The numpy fast path: field offsets found once per message layout (hand-written; no library gathers CDR in bulk)
+
+
+_SIZES = {'bool': 1, 'byte': 1, 'char': 1, 'int8': 1, 'uint8': 1, 'int16': 2, 'uint16': 2, 'int32': 4,
+          'uint32': 4, 'float32': 4, 'int64': 8, 'uint64': 8, 'float64': 8}
+_DTYPES = {'bool': '?', 'byte': 'u1', 'char': 'u1', 'int8': 'i1', 'uint8': 'u1', 'int16': '<i2', 'uint16': '<u2',
+           'int32': '<i4', 'uint32': '<u4', 'float32': '<f4', 'int64': '<i8', 'uint64': '<u8', 'float64': '<f8'}
+_CDR_LE = b'\x00\x01'
+
+
+class _Unsupported(Exception):
+    """A message the fast path does not parse; the caller decodes the topic with mcap_ros2."""
+
+
+class _Walker:
+    """Walks one little-endian CDR message along its type, noting where each primitive lies.
+
+    ``leaves`` maps a field key (names and message-array indexes) to (offset,
+    type, count; None for a scalar); ``lengths`` holds the offset of every
+    string or sequence length read, the only bytes that move later fields.
+    """
+
+    def __init__(self, data: bytes, definitions: dict[str, dict[str, FieldType]]) -> None:
+        self.data, self.definitions = data, definitions
+        self.leaves: dict[tuple, tuple[int, str, int | None]] = {}
+        self.lengths: list[int] = []
+
+    @staticmethod
+    def align(position: int, size: int) -> int:
+        return position + (-(position - 4)) % size  # CDR aligns from the end of the 4-byte header
+
+    def length(self, position: int) -> tuple[int, int]:
+        position = self.align(position, 4)
+        if position + 4 > len(self.data):
+            raise _Unsupported
+        self.lengths.append(position)
+        return int.from_bytes(self.data[position:position + 4], 'little'), position + 4
+
+    def message(self, type_name: str, position: int, key: tuple) -> int:
+        fields = self.definitions[type_name]
+        if not fields:
+            return position + 1  # the uint8 ROS 2 gives an empty message
+        for name, kind in fields.items():
+            position = self.field(kind, position, (*key, name))
+        return position
+
+    def field(self, kind: FieldType, position: int, key: tuple) -> int:
+        if not kind.array:
+            return self.value(kind.base, position, key)
+        count, position = (kind.size, position) if kind.array == 'fixed' else self.length(position)
+        if kind.base in _SIZES:
+            size = _SIZES[kind.base]
+            position = self.align(position, size) if count else position
+            self.leaves[key] = (position, kind.base, count)
+            return position + size * count
+        for index in range(count):
+            position = self.value(kind.base, position, (*key, index))
+        return position
+
+    def value(self, base: str, position: int, key: tuple) -> int:
+        if base in _SIZES:
+            position = self.align(position, _SIZES[base])
+            self.leaves[key] = (position, base, None)
+            return position + _SIZES[base]
+        if base == 'string':
+            size, position = self.length(position)
+            return position + size
+        if base in STRINGS:
+            raise _Unsupported
+        return self.message(base, position, key)
+
+
+def _leaf(walker: _Walker, path: FieldPath, width: int, log_time: int) -> tuple[int, str, int]:
+    """Byte offset, type and count of the numbers a path picks in the walked message."""
+    steps = path.steps
+    tail = steps[-1] if not isinstance(steps[-1], str) else None
+    key = tuple(steps[:-1]) if tail is not None else tuple(steps)
+    found = walker.leaves.get(key)
+    if found is None:
+        raise BagError(f'{path}: the message at log time {log_time} ns is too short for the index')
+    offset, base, count = found
+    first = tail if isinstance(tail, int) else tail[0] if tail is not None else 0
+    if count is not None and first + width > count:
+        raise BagError(f'{path}: the message at log time {log_time} ns has {max(count - first, 0)} values '
+                       f'there, the path needs {width}')
+    return offset + first * _SIZES[base], base, width
+
+
+def _cdr_columns(payloads: list[bytes], stamps: np.ndarray, topic_types: tuple[str, dict],
+                 paths: dict[str, tuple[FieldPath, int]]) -> dict[str, np.ndarray]:
+    """Every path's numbers for every message, gathered with numpy.
+
+    Messages of one byte size whose string and sequence lengths agree share
+    one layout: the first of them is walked in Python, the rest are read at
+    the same offsets in one gather per path.
+    """
+    type_name, definitions = topic_types
+    sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
+    buffer = np.frombuffer(b''.join(payloads), dtype=np.uint8)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    columns = {name: np.empty((len(payloads), width)) for name, (_, width) in paths.items()}
+    pending = np.arange(len(payloads))
+    while len(pending):
+        first = int(pending[0])
+        data = payloads[first]
+        if data[:2] != _CDR_LE:
+            raise _Unsupported
+        walker = _Walker(data, definitions)
+        walker.message(_short(type_name), 4, ())
+        leaves = {name: _leaf(walker, path, width, int(stamps[first])) for name, (path, width) in paths.items()}
+        same = pending[sizes[pending] == sizes[first]]
+        same = same[_same_layout(buffer, starts[same], starts[first], walker.lengths)]
+        for name, (offset, base, width) in leaves.items():
+            picked = gather(buffer, starts[same] + offset, _SIZES[base] * width)
+            columns[name][same] = np.ascontiguousarray(picked).view(_DTYPES[base]).reshape(len(same), width)
+        pending = np.setdiff1d(pending, same, assume_unique=True)
+    return columns
+
+
+def _same_layout(buffer: np.ndarray, starts: np.ndarray, reference: int, lengths: list[int]) -> np.ndarray:
+    """Mask of the messages whose encapsulation header and every length field equal the reference's."""
+    checked = [0, 1, *(position + i for position in lengths for i in range(4))]
+    offsets = np.array(checked, dtype=np.int64)
+    return (buffer[starts[:, None] + offsets] == buffer[reference + offsets]).all(axis=1)
 
 
 def _where(spec: Spec, name: str) -> str:

@@ -248,3 +248,28 @@ def test_expression_evaluates_functions_and_comparisons():
     expression = Expression.parse('wrap(atan2(y, x) + 2 * 3.14159265358979) * (d <= 1) + max(x, 0) ** 2', 'test')
     values = {'x': np.array([1.0, -1.0]), 'y': np.array([1.0, 0.0]), 'd': np.array([0.5, 2.0])}
     np.testing.assert_allclose(expression(values), [np.pi / 4 + 1.0, 0.0], atol=1e-9)
+
+
+def test_dataset_spec_fast_path_matches_mcap_ros2_on_changing_layouts(tmp_path):
+    """Frame ids and sequences of changing lengths move every later field: each layout is read right."""
+    rng = np.random.default_rng(0)
+    odometry, arrays = [], []
+    for i, t in enumerate(_times(50, 1.0)):
+        msg = _odometry(t)
+        msg.header.frame_id = 'o' * int(rng.integers(0, 9))
+        msg.child_frame_id = 'b' * (i % 5)
+        odometry.append((t, msg))
+        array = Float64MultiArray(data=list(rng.normal(size=int(rng.integers(3, 7)))))
+        array.layout.data_offset = i
+        arrays.append((t, array))
+    bag = _write(tmp_path / 'layouts', {
+        '/odom': ('nav_msgs/msg/Odometry', odometry), '/arr': ('std_msgs/msg/Float64MultiArray', arrays),
+        '/cmd_vel': ('geometry_msgs/msg/Twist', [(t + 0.001, _twist(t, 0)) for t in _times(50, 1.0)]),
+        '/reward': ('std_msgs/msg/Float64', [(0.0, Float64())]),
+    })
+    spec = parse_spec(_spec(observation=['/odom.twist.twist.linear.x', '/odom.pose.covariance[3:5]',
+                                         '/arr.data[0:3]', '/arr.layout.data_offset', '/odom.header.stamp.sec']))
+    data = transitions(spec, bag)
+    expected = np.array([[msg.twist.twist.linear.x, *msg.pose.covariance[3:5], *array.data[:3],
+                          array.layout.data_offset, 0.0] for (_, msg), (_, array) in zip(odometry, arrays)])
+    np.testing.assert_array_equal(data.observation, expected[:-1])
