@@ -195,6 +195,12 @@ def _progress_bar(total: int, enabled: bool):
     return bar, update
 
 
+def _strict(values: dict) -> dict:
+    """NaN (no held-out part, say) as null: strict JSON has no NaN."""
+    return {name: None if isinstance(value, float) and not np.isfinite(value) else value
+            for name, value in values.items()}
+
+
 def train(dataset: Dataset, config: FittedQConfig, out: str | Path, *, progress: bool = True,
           episodes: int = 200) -> dict:
     """Fit, evaluate, and write the policy, the loss plot and the summary to ``out``; returns the summary."""
@@ -230,6 +236,8 @@ def train(dataset: Dataset, config: FittedQConfig, out: str | Path, *, progress:
         'num_actions': dataset.num_actions, 'num_states': dataset.num_states,
         'history': [dataclasses.asdict(record) for record in result.history], 'summary': summary,
     }
+    summary = _strict(summary)
+    metadata.update(summary=summary, history=[_strict(record) for record in metadata['history']])
     save_arrays(out / POLICY, agent.state(), metadata)
     plot_losses(result, out / 'loss.png')
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))

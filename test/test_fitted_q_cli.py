@@ -178,3 +178,14 @@ def test_fitted_q_cli_online_through_nodes_records_and_refits(tmp_path, ros_env,
     assert report['online']['ratio'] >= 0.9
     assert report['offline']['ratio'] >= 0.9
     assert (out / 'bag' / 'metadata.yaml').exists()
+
+
+def test_fitted_q_cli_without_holdout_writes_strict_json(tmp_path):
+    lake = random_bag(tmp_path, 'FrozenLake-v1', 4, 50)
+    summary = train(tmp_path, [lake], '--holdout', '0', '--iterations', '5')
+    assert summary['holdout_loss'] is None and summary['holdout_transitions'] == 0
+
+    def refuse(constant):
+        raise ValueError(constant)
+
+    json.loads((tmp_path / 'fit' / 'policy.json').read_text(), parse_constant=refuse)
