@@ -629,25 +629,61 @@ def extract(spec: Spec, reader) -> tuple[dict[str, Series], dict[str, np.ndarray
         listing = ', '.join(sorted(types)) or 'none'
         raise BagError(f'{spec.source}: episodes.topic: the bag has no topic {spec.episode_topic} (topics: {listing})')
     topics = spec.topics | {spec.episode_topic} - {None}
-    times: dict[str, list[int]] = {topic: [] for topic in topics}
-    payloads: dict[str, list[bytes]] = {topic: [] for topic in topics}
-    for message in reader.messages(sorted(topics)):
-        times[message.topic].append(message.log_time)
-        payloads[message.topic].append(message.data)
-    stamps = {topic: np.array(found, dtype=np.int64) for topic, found in times.items()}
-    series = {}
-    for topic in spec.topics:
+    parts = _topic_records(reader, topics)
+    series, stamps = {}, {}
+    for topic in sorted(topics):
         names = [name for name, path in spec.paths.items() if path.topic == topic]
         paths = {name: (spec.paths[name], widths[name]) for name in names}
-        try:
-            columns = _cdr_columns(payloads[topic], stamps[topic], types[topic], paths)
-        except _Unsupported:
-            columns = _decoded_columns(payloads[topic], stamps[topic], reader, topic, paths)
-        series.update({name: Series(stamps[topic], columns[name]) for name in names})
+        found = [(part[3], _columns(reader, topic, types[topic], paths, part)) for part in parts[topic]]
+        log_time = np.concatenate([time for time, _ in found]) if found else np.empty(0, np.int64)
+        order = np.argsort(log_time, kind='stable')
+        stamps[topic] = log_time[order]
+        for name, (_, width) in paths.items():
+            values = np.vstack([columns[name] for _, columns in found]) if found else np.empty((0, width))
+            series[name] = Series(stamps[topic], values[order])
     return series, stamps
 
 
-def _decoded_columns(payloads: list[bytes], stamps: np.ndarray, reader, topic: str,
+def _topic_records(reader, topics: set[str]) -> dict[str, list[tuple]]:
+    """(records, data starts, sizes, log times) of each topic's messages, chunk by chunk, without a copy.
+
+    The chunk walk is ``msg_bridge.bag``'s own (the one ``read_steps`` uses).
+    """
+    from msg_bridge.bag import _channel_ids, _chunk_offsets
+
+    parts: dict[str, list[tuple]] = {topic: [] for topic in topics}
+    for chunk in reader._chunks(topics, None, None):
+        records = chunk.load()
+        if records is not None:
+            _add_parts(parts, chunk.file, records, _chunk_offsets(chunk, records, _channel_ids(chunk.file, topics)))
+    for file in reader.files:
+        if file.loose:
+            _add_parts(parts, file, file.buffer, np.array(file.loose, dtype=np.int64))
+    return parts
+
+
+def _add_parts(parts: dict[str, list[tuple]], file, records: np.ndarray, offsets: np.ndarray) -> None:
+    from msg_bridge.bag import _message_fields
+
+    if not len(offsets):
+        return
+    channel, _, log_time, _, start, size = _message_fields(records, offsets)
+    for topic, found in parts.items():
+        mask = np.isin(channel, [cid for cid, entry in file.channels.items() if entry.topic == topic])
+        if mask.any():
+            found.append((records, start[mask], size[mask], log_time[mask]))
+
+
+def _columns(reader, topic: str, topic_types: tuple[str, dict], paths: dict[str, tuple[FieldPath, int]],
+             part: tuple) -> dict[str, np.ndarray]:
+    try:
+        return _cdr_columns(*part, topic_types, paths)
+    except _Unsupported:
+        return _decoded_columns(*part, reader, topic, paths)
+
+
+def _decoded_columns(records: np.ndarray, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray, reader,
+                     topic: str,
                      paths: dict[str, tuple[FieldPath, int]]) -> dict[str, np.ndarray]:
     """The slow path: decode each message with ``mcap_ros2`` and pick the fields in Python."""
     from mcap_ros2.decoder import DecoderFactory
@@ -657,8 +693,8 @@ def _decoded_columns(payloads: list[bytes], stamps: np.ndarray, reader, topic: s
     decode = DecoderFactory().decoder_for('cdr', schema)
     getters = {name: _getter(path) for name, (path, _) in paths.items()}
     values: dict[str, list] = {name: [] for name in paths}
-    for data, log_time in zip(payloads, stamps.tolist()):
-        decoded = decode(data)
+    for start, size, log_time in zip(starts.tolist(), sizes.tolist(), log_times.tolist()):
+        decoded = decode(records[start:start + size].tobytes())
         for name, (path, width) in paths.items():
             values[name].append(_numbers(getters[name], decoded, width, path, log_time))
     return {name: np.array(values[name], dtype=np.float64).reshape(-1, paths[name][1]) for name in paths}
@@ -752,32 +788,30 @@ def _leaf(walker: _Walker, path: FieldPath, width: int, log_time: int) -> tuple[
     return offset + first * _SIZES[base], base, width
 
 
-def _cdr_columns(payloads: list[bytes], stamps: np.ndarray, topic_types: tuple[str, dict],
-                 paths: dict[str, tuple[FieldPath, int]]) -> dict[str, np.ndarray]:
-    """Every path's numbers for every message, gathered with numpy.
+def _cdr_columns(records: np.ndarray, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
+                 topic_types: tuple[str, dict], paths: dict[str, tuple[FieldPath, int]]) -> dict[str, np.ndarray]:
+    """Every path's numbers for the messages at ``starts`` in ``records``, gathered with numpy.
 
     Messages of one byte size whose string and sequence lengths agree share
     one layout: the first of them is walked in Python, the rest are read at
     the same offsets in one gather per path.
     """
     type_name, definitions = topic_types
-    sizes = np.fromiter(map(len, payloads), dtype=np.int64, count=len(payloads))
-    buffer = np.frombuffer(b''.join(payloads), dtype=np.uint8)
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    columns = {name: np.empty((len(payloads), width)) for name, (_, width) in paths.items()}
-    pending = np.arange(len(payloads))
+    columns = {name: np.empty((len(starts), width)) for name, (_, width) in paths.items()}
+    pending = np.arange(len(starts))
     while len(pending):
         first = int(pending[0])
-        data = payloads[first]
+        begin = int(starts[first])
+        data = records[begin:begin + int(sizes[first])].tobytes()
         if data[:2] != _CDR_LE:
             raise _Unsupported
         walker = _Walker(data, definitions)
         walker.message(_short(type_name), 4, ())
-        leaves = {name: _leaf(walker, path, width, int(stamps[first])) for name, (path, width) in paths.items()}
+        leaves = {name: _leaf(walker, path, width, int(log_times[first])) for name, (path, width) in paths.items()}
         same = pending[sizes[pending] == sizes[first]]
-        same = same[_same_layout(buffer, starts[same], starts[first], walker.lengths)]
+        same = same[_same_layout(records, starts[same], begin, walker.lengths)]
         for name, (offset, base, width) in leaves.items():
-            picked = gather(buffer, starts[same] + offset, _SIZES[base] * width)
+            picked = gather(records, starts[same] + offset, _SIZES[base] * width)
             columns[name][same] = np.ascontiguousarray(picked).view(_DTYPES[base]).reshape(len(same), width)
         pending = np.setdiff1d(pending, same, assume_unique=True)
     return columns
