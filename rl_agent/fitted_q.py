@@ -135,10 +135,13 @@ def plot_losses(result: FitResult, path: Path) -> None:
     from matplotlib import pyplot
 
     iterations = [record.iteration for record in result.history]
+    train = np.array([record.train_loss for record in result.history])
+    held = np.array([record.holdout_loss for record in result.history])
     figure, axes = pyplot.subplots(figsize=(6, 3.5))
-    axes.plot(iterations, [record.train_loss for record in result.history], label='training')
-    axes.plot(iterations, [record.holdout_loss for record in result.history], label='held out')
-    axes.set_yscale('log')
+    axes.plot(iterations, train, label='training')
+    axes.plot(iterations, held, label='held out')
+    if np.any(np.concatenate([train, held]) > 0):  # NaN compares False
+        axes.set_yscale('log')
     axes.xaxis.get_major_locator().set_params(integer=True)
     axes.set_xlabel('iteration')
     axes.set_ylabel('mean squared Bellman error')
