@@ -268,11 +268,12 @@ def evaluate(policy_dir: str | Path, bags: list[str], *, episodes: int = 200, se
     agent, metadata = load_policy(policy_dir)
     config = agent.config
     report: dict = {'regressor': agent.q.kind, 'gamma': config.gamma}
+    info = EnvInfo(**metadata['env']) if metadata.get('env') else None
     if bags:
         dataset = load_dataset(bags)
         policy = functools.partial(agent.act, explore=False)
         report.update(fitted_q_evaluation(dataset.data, policy, config, agent.num_actions, agent.num_states))
-    info = EnvInfo(**metadata['env']) if metadata.get('env') else None
+        info = dataset.info or info  # the env the bags name, else the one the policy was fitted for
     report['sim'] = sim_evaluation(agent, info, config.gamma, episodes, seed)
     return report
 
