@@ -189,3 +189,11 @@ def test_fitted_q_cli_without_holdout_writes_strict_json(tmp_path):
         raise ValueError(constant)
 
     json.loads((tmp_path / 'fit' / 'policy.json').read_text(), parse_constant=refuse)
+
+
+def test_fitted_q_cli_bags_of_different_envs_named(tmp_path, capsys):
+    lake = random_bag(tmp_path, 'FrozenLake-v1', 2, 20)
+    cliff = random_bag(tmp_path, 'CliffWalking-v1', 2, 20)
+    assert main(['train', str(lake), str(cliff), '--out', str(tmp_path / 'fit'), '--no-progress']) == 2
+    error = capsys.readouterr().err
+    assert 'the bags hold different envs' in error and 'FrozenLake-v1' in error and 'CliffWalking-v1' in error
