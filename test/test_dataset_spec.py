@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import yaml
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
@@ -273,3 +274,20 @@ def test_dataset_spec_fast_path_matches_mcap_ros2_on_changing_layouts(tmp_path):
     expected = np.array([[msg.twist.twist.linear.x, *msg.pose.covariance[3:5], *array.data[:3],
                           array.layout.data_offset, 0.0] for (_, msg), (_, array) in zip(odometry, arrays)])
     np.testing.assert_array_equal(data.observation, expected[:-1])
+
+
+def test_fitted_q_train_spec_trains_on_a_robot_bag(robot_bag, tmp_path, capsys):
+    from rl_agent.fitted_q import load_policy
+    from rl_agent.fitted_q import main as fitted_q
+
+    spec = tmp_path / 'spec.yaml'
+    spec.write_text(yaml.safe_dump(_spec(observation=['/odom.pose.pose.position.x', '/arr.data[0:2]'])))
+    out = tmp_path / 'fitted'
+    assert fitted_q(['train', str(robot_bag), '--spec', str(spec), '--out', str(out), '--regressor', 'linear',
+                     '--iterations', '3', '--holdout', '0', '--no-progress']) == 0
+    agent, metadata = load_policy(out)
+    assert metadata['num_actions'] == 3 and metadata['steps'] == 19
+    assert agent.act(np.zeros((2, 3)), explore=False).shape == (2,)
+    spec.write_text(yaml.safe_dump(_spec(action={'field': '/cmd_vel.angular.z', 'continuous': True})))
+    assert fitted_q(['train', str(robot_bag), '--spec', str(spec), '--out', str(out), '--no-progress']) == 2
+    assert 'action is continuous; fitted_q needs action.bins' in capsys.readouterr().err
