@@ -11,7 +11,15 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Empty, Float64, Float64MultiArray, String
 
 from msg_bridge.bag import Writer
-from msg_bridge.dataset_spec import Expression, load_spec, parse_path, parse_spec, transitions
+from msg_bridge.dataset_spec import (
+    Expression,
+    fill_command,
+    live_observation,
+    load_spec,
+    parse_path,
+    parse_spec,
+    transitions,
+)
 from msg_bridge.errors import BagError, ConfigError
 
 START = 1_000_000_000_000
@@ -291,3 +299,14 @@ def test_fitted_q_train_spec_trains_on_a_robot_bag(robot_bag, tmp_path, capsys):
     spec.write_text(yaml.safe_dump(_spec(action={'field': '/cmd_vel.angular.z', 'continuous': True})))
     assert fitted_q(['train', str(robot_bag), '--spec', str(spec), '--out', str(out), '--no-progress']) == 2
     assert 'action is continuous; fitted_q needs action.bins' in capsys.readouterr().err
+
+
+def test_dataset_spec_live_observation_and_command_on_rclpy_messages():
+    spec = parse_spec(_spec(
+        fields={'x': '/odom.pose.pose.position.x'}, observation=[{'double': '2 * x'}, '/odom.pose.covariance[1:3]'],
+        action={'field': '/cmd_vel.angular.z', 'bins': [-1.0, 1.0], 'fixed': {'linear.x': 0.25}},
+    ))
+    observation = live_observation(spec, {'/odom': _odometry(3.0)})
+    np.testing.assert_allclose(observation, [[6.0, 4.0, 5.0]])
+    command = fill_command(spec, Twist(), spec.bins[1])
+    assert (command.linear.x, command.angular.z) == (0.25, 1.0)
