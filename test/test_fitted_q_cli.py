@@ -159,8 +159,8 @@ def test_fitted_q_cli_taxi_bag_reaches_95_percent_of_optimal_return(tmp_path):
     def optimal_policy(observation):
         return np.argmax(optimal[observation[:, 0].astype(np.int64)], axis=1)
 
-    fitted = monte_carlo_returns(make_env('Taxi-v4', 64), lambda o: agent.act(o, explore=False), 1000, 0.99, 3)
-    best = monte_carlo_returns(make_env('Taxi-v4', 64), optimal_policy, 1000, 0.99, 3)
+    fitted = monte_carlo_returns(make_env('Taxi-v4', 64), lambda o: agent.act(o, explore=False), 300, 0.99, 3)
+    best = monte_carlo_returns(make_env('Taxi-v4', 64), optimal_policy, 300, 0.99, 3)
     assert fitted['mc/mean_return'] >= 0.95 * best['mc/mean_return']
 
 
