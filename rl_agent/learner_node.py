@@ -129,8 +129,10 @@ class LearnerNode(Node):
             return
         if self.done and self.config.mode == 'train':
             return
-        if self.replay is not None and not self.replay.connected:
-            return  # env_sim sends the step again; learning starts with the replay node in place
+        if self.replay is not None and not self.replay.connected and self.first_step is None:
+            # env_sim sends the step again; learning starts with the replay node in place, and
+            # goes on (from real steps only) if that node dies later.
+            return
         try:
             batch = decode_step(msg, num_envs=self.env_limit, num_actions=self.info.num_actions)
         except InvalidMessage as error:

@@ -7,6 +7,7 @@ import signal
 import pytest
 from test_closed_loop import GAMMA, TRAINED, exact_values
 
+from msg_bridge.bag import read_steps
 from rl_agent.policy_file import load_arrays
 
 ENV = {'env': 'FrozenLake-v1', 'num_envs': 64, 'resend_period': 0.2}
@@ -35,6 +36,34 @@ def test_kill_9_of_env_and_learner_mid_training_still_reaches_95_percent(launch,
     assert int(match.group(1)) == metadata['env_steps'] >= 60_000
     restarted.wait_for(TRAINED, timeout=120)
 
+    arrays, _ = load_arrays(tmp_path / 'policy')
+    learned, optimal = exact_values('FrozenLake-v1', arrays['q_values'])
+    assert learned >= 0.95 * optimal
+
+
+@pytest.mark.slow
+def test_kill_9_of_replay_buffer_and_recorder_keeps_the_rest_running_and_the_bag_readable(launch, tmp_path):
+    env = launch('env_sim', ENV)
+    recorder = launch('recorder', {'output': str(tmp_path / 'bag')})
+    recorder.wait_for('subscribed to /rl/step', timeout=30)
+    replay_parameters = {'persist_path': str(tmp_path / 'replay.npz'), 'persist_every': 500}
+    replay = launch('replay_buffer', replay_parameters)
+    learner = launch('learner', {
+        'policy_path': str(tmp_path / 'policy'), 'max_steps': 200_000, 'epsilon_decay_steps': 50_000,
+        'gamma': GAMMA, 'replay': True, 'replay_updates': 1, 'log_every': 100,
+    })
+    learner.wait_for(r'steps=[3-9]\d{4} ', timeout=120)
+
+    replay.process.send_signal(signal.SIGKILL)
+    recorder.process.send_signal(signal.SIGKILL)
+    replay.process.wait(timeout=5)
+    recorder.process.wait(timeout=5)
+    steps_at_kill = read_steps(tmp_path / 'bag', validate=False)  # readable up to the cut, never rewritten
+    assert len(steps_at_kill) > 1000
+    assert env.process.poll() is None and learner.process.poll() is None
+
+    launch('replay_buffer', replay_parameters).wait_for(r'loaded \d+ transitions', timeout=30)
+    learner.wait_for(TRAINED, timeout=180)
     arrays, _ = load_arrays(tmp_path / 'policy')
     learned, optimal = exact_values('FrozenLake-v1', arrays['q_values'])
     assert learned >= 0.95 * optimal
