@@ -5,7 +5,7 @@ Three measurements, side by side, written to bench/results/bags.json:
 - write: ``msg_bridge.bag.Writer`` in-process, building a 1,000,000-step bag
   (one env per message, so 1,000,000 messages; and 64 envs per message);
 - read: the same bags decoded into arrays by ``read_steps`` (the numpy fast
-  path, with validation) vs ``mcap_ros2``'s decoder and ``rosbags``'
+  path, with validation as by default, and without) vs ``mcap_ros2``'s decoder and ``rosbags``'
   deserializer, one message at a time, each turned into a numpy array (the
   library readers run on the first ``--library-messages`` messages of the
   1-env bag and their rate is what is compared);
@@ -25,6 +25,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -75,13 +76,34 @@ def write_bag(path: Path, num_envs: int) -> dict:
             'messages_per_s': round(count / seconds), 'bag_mb': round(size / 1e6, 2)}
 
 
-def fast_read(path: Path) -> dict:
+def fast_read(path: Path, validate: bool = True) -> dict:
     start = time.perf_counter()
-    steps = read_steps(path)
+    steps = read_steps(path, validate=validate)
     seconds = time.perf_counter() - start
     assert len(steps) == STEPS, len(steps)
     return {'rows': len(steps), 'messages': steps.message_count, 'seconds': round(seconds, 3),
             'messages_per_s': round(steps.message_count / seconds), 'rows_per_s': round(len(steps) / seconds)}
+
+
+def best_reads(path: Path, limit: int, repeats: int) -> dict:
+    """Each reader ``repeats`` times, interleaved, keeping each one's fastest run.
+
+    The machine is shared with other jobs, so load comes and goes: interleaving
+    gives every reader the same chances, and the best run is the least disturbed.
+    """
+    readers = {
+        'fast_path': lambda: fast_read(path),
+        'fast_path_unvalidated': lambda: fast_read(path, validate=False),
+        'mcap_ros2': lambda: mcap_ros2_read(path, limit),
+        'rosbags': lambda: rosbags_read(path, limit),
+    }
+    best: dict[str, dict] = {}
+    for _ in range(repeats):
+        for name, run in readers.items():
+            result = run()
+            if name not in best or result['seconds'] < best[name]['seconds']:
+                best[name] = result
+    return best
 
 
 def mcap_ros2_read(path: Path, limit: int) -> dict:
@@ -166,13 +188,19 @@ def record_rate(num_envs: int, steps: int, work: Path) -> dict:
     }
 
 
+def _exit(signum: int, frame) -> None:
+    raise SystemExit(1)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--library-messages', type=int, default=100_000)
+    parser.add_argument('--repeats', type=int, default=3, help='runs of each reader; the best counts')
     parser.add_argument('--record-envs', type=int, nargs='*', default=[1, 64, 1024])
     parser.add_argument('--record-seconds', type=float, default=5.0)
     parser.add_argument('--out', type=Path, default=ROOT / 'bench' / 'results' / 'bags.json')
     options = parser.parse_args()
+    signal.signal(signal.SIGTERM, _exit)  # run the finally blocks that stop the nodes
     work = Path(tempfile.mkdtemp(prefix='bench_bags_'))
     foundation = {1: 728, 64: 40_374, 1024: 329_823}  # env steps/s, bench/results/closed_loop.json
     results: dict = {'benchmark': 'bags', 'steps': STEPS, 'write': [], 'read': [], 'record': []}
@@ -180,13 +208,13 @@ def main() -> int:
         for num_envs in (1, 64):
             path = work / f'steps_{num_envs}'
             results['write'].append(write_bag(path, num_envs))
-            read = {'num_envs': num_envs, 'fast_path': fast_read(path)}
             limit = options.library_messages if num_envs == 1 else STEPS
-            read['mcap_ros2'] = mcap_ros2_read(path, limit)
-            read['rosbags'] = rosbags_read(path, limit)
+            read = {'num_envs': num_envs, **best_reads(path, limit, options.repeats)}
             fast = read['fast_path']['messages_per_s']
             read['fast_vs_mcap_ros2'] = round(fast / read['mcap_ros2']['messages_per_s'], 1)
             read['fast_vs_rosbags'] = round(fast / read['rosbags']['messages_per_s'], 1)
+            unvalidated = read['fast_path_unvalidated']['messages_per_s']
+            read['unvalidated_vs_mcap_ros2'] = round(unvalidated / read['mcap_ros2']['messages_per_s'], 1)
             results['read'].append(read)
             print(json.dumps(read), flush=True)
             shutil.rmtree(path)
