@@ -55,6 +55,9 @@ class SpecPolicyNode(Node):
         self.spec = load_spec(self.config.spec)
         if self.spec.bins is None:
             raise ConfigError(f'{self.config.spec}: action has no bins; spec_policy serves discrete policies')
+        if not all(isinstance(step, str) for step in self.spec.action.steps):
+            raise ConfigError(f'{self.config.spec}: action.field {self.spec.action} indexes an array; '
+                              'spec_policy sets plain command fields such as /cmd_vel.angular.z')
         self.agent = None
         if self.config.policy_path:
             self.agent, _ = load_policy(self.config.policy_path)
