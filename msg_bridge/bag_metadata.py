@@ -45,6 +45,9 @@ _POLICIES = {
                    'best_available'),
 }
 _DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
+# libyaml's emitter and parser when PyYAML has them: every split file carries the metadata.
+_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
 
 
 @dataclass
@@ -166,7 +169,7 @@ def _as_dict(metadata: BagMetadata) -> dict:
 
 def dump(metadata: BagMetadata) -> str:
     """The YAML text of ``metadata.yaml`` (version 9 layout)."""
-    return yaml.safe_dump(_as_dict(metadata), sort_keys=False, default_flow_style=False)
+    return yaml.dump(_as_dict(metadata), Dumper=_DUMPER, sort_keys=False, default_flow_style=False)
 
 
 def _nanoseconds(section: Any, key: str) -> int:
@@ -212,7 +215,7 @@ def load(path: Path) -> BagMetadata:
     :raises BagError: naming the file when it is not rosbag2 metadata.
     """
     try:
-        document = yaml.safe_load(path.read_text())
+        document = yaml.load(path.read_text(), Loader=_LOADER)
         info = document['rosbag2_bagfile_information']
         return _parse(info)
     except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError) as error:
