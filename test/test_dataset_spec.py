@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 import pytest
 import yaml
@@ -310,3 +312,18 @@ def test_dataset_spec_live_observation_and_command_on_rclpy_messages():
     np.testing.assert_allclose(observation, [[6.0, 4.0, 5.0]])
     command = fill_command(spec, Twist(), spec.bins[1])
     assert (command.linear.x, command.angular.z) == (0.25, 1.0)
+
+
+def test_dataset_spec_big_endian_messages_are_decoded_by_mcap_ros2(tmp_path):
+    """The numpy path reads little-endian CDR; a big-endian publisher's messages take the mcap_ros2 path."""
+    with Writer(tmp_path / 'endian', compression='none') as writer:
+        writer.add_topic('/big', 'std_msgs/msg/Float64')
+        writer.add_topic('/cmd_vel', 'geometry_msgs/msg/Twist')
+        writer.add_topic('/reward', 'std_msgs/msg/Float64')
+        for i in range(5):
+            writer.write('/big', b'\x00\x00\x00\x00' + struct.pack('>d', 1.5 * i), START + i * SECOND)
+            writer.write('/cmd_vel', serialize_message(_twist(0.0, i)), START + i * SECOND + 1)
+            writer.write('/reward', serialize_message(Float64(data=float(i))), START + i * SECOND + 2)
+    data = transitions(parse_spec(_spec(observation=['/big.data'])), tmp_path / 'endian')
+    np.testing.assert_allclose(data.observation[:, 0], [0.0, 1.5, 3.0, 4.5])
+    np.testing.assert_allclose(data.reward, [0.0, 1.0, 2.0, 3.0])  # reward i comes 1 ns after command i
