@@ -80,7 +80,7 @@ def test_bag_cdr_encoder_matches_rclpy():
 
 
 @pytest.mark.parametrize('compression', ['none', 'zstd', 'lz4'])
-@pytest.mark.parametrize('split', [{}, {'max_file_size': 20_000}, {'max_duration': 0.05}])
+@pytest.mark.parametrize('split', [{}, {'max_file_size': 5_000}, {'max_duration': 0.05}])
 def test_bag_round_trip_keeps_order_times_and_bytes(tmp_path, compression, split):
     batches = step_rows(200)
     path = write_bag(tmp_path / 'run', batches, compression=compression, chunk_size=2_000, **split)
