@@ -109,7 +109,7 @@ def loop_rate(num_envs: int, seconds: float, guess: float, out: Path) -> float:
     nodes = [
         NodeProcess.node('env_sim', {'env': ENV, 'num_envs': num_envs}, env, out),
         NodeProcess.node('learner', {'policy_path': str(policy), 'max_steps': steps, 'exit_when_done': True,
-                                     'log_every': 10**9}, env, out),
+                                     'log_every': 10**9, 'resume': False}, env, out),
     ]
     try:
         nodes[1].wait_for(r'training done', timeout=seconds * 20 + 60)
