@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -68,13 +69,14 @@ def exact_value(agent: Agent, env: BatchEnv, gamma: float) -> tuple[float, float
 
 
 def run_loop(agent: Agent, env: BatchEnv, *, steps: int | None = None, episodes: int | None = None,
-             learn: bool = True, seed: int = 0) -> EpisodeStats:
+             learn: bool = True, seed: int = 0, until: Callable[[EpisodeStats], bool] | None = None) -> EpisodeStats:
     """Run the closed loop in-process, as the env_sim and learner nodes do, until a budget is spent.
 
     :param steps: stop after this many env steps (summed over envs).
     :param episodes: stop once this many episodes have finished; their returns
         are the last ``episodes`` entries of the result's ``recent``.
     :param learn: update the agent and explore (train mode), else act greedily (eval mode).
+    :param until: also stop once this returns True, asked after every batch (e.g. a learning-curve check).
     """
     session = EnvSession(env, seed)
     builder = TransitionBuilder(env.action_size)
@@ -85,6 +87,8 @@ def run_loop(agent: Agent, env: BatchEnv, *, steps: int | None = None, episodes:
         if learn:
             agent.update(transitions)
         stats.add(transitions)
+        if until is not None and until(stats):
+            break
         actions = np.asarray(agent.act(batch.observation, explore=learn)).reshape(len(batch), -1)
         batch = session.offer(ActionBatch(batch.env_index, batch.episode, batch.step, actions))
     return stats

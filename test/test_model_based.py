@@ -9,13 +9,15 @@ from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.model_based import CountModel, ModelBased, ModelBasedConfig
 from rl_agent.algorithms.planning import evaluate_policy, greedy, start_value, value_iteration
+from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
 from rl_agent.evaluation import exact_value, run_loop
 from rl_agent.policy_file import load_arrays
 from rl_env_sim.envs import make_env
 from rl_env_sim.envs.hallway import LEFT, RIGHT
 
 GAMMA = 0.99
-BUDGET = 20_000  # env steps given to both learners through ROS
+BUDGET = 12_288  # env steps given to both learners through ROS
+CHECK_EVERY = 1_024  # env steps between exact evaluations of the greedy policy
 TRAINED = r'training done after (\d+) steps'
 
 
@@ -88,6 +90,33 @@ def test_model_based_state_round_trips_through_load_state():
     np.testing.assert_allclose(copy.state()['q_values'], solved.q_values, atol=1e-6)
 
 
+def steps_to_95_percent(agent, seed: int, limit: int) -> int | None:
+    """Env steps until the greedy policy first reaches 95% of the optimal start value (checked every 1,024)."""
+    env = make_env('FrozenLake-v1', 64)
+    curve = {'checked': 0, 'reached': None}
+
+    def reached(stats) -> bool:
+        if stats.steps - curve['checked'] >= CHECK_EVERY:
+            curve['checked'] = stats.steps
+            learned, optimal = exact_value(agent, env, GAMMA)
+            if learned >= 0.95 * optimal:
+                curve['reached'] = stats.steps
+        return curve['reached'] is not None
+
+    run_loop(agent, env, steps=limit, seed=seed, until=reached)
+    return curve['reached']
+
+
+def test_model_based_frozenlake_needs_fewer_steps_than_q_learning_on_every_seed():
+    for seed in range(3):
+        model_based = steps_to_95_percent(
+            ModelBased(16, 4, ModelBasedConfig(epsilon_decay_steps=10_000, seed=seed)), seed, 12_288)
+        q_learning = steps_to_95_percent(
+            QLearning(16, 4, QLearningConfig(epsilon_decay_steps=10_000, seed=seed)), seed, 50_000)
+        print(f'seed {seed}: 95% of optimal after {model_based} steps (model_based), {q_learning} (q_learning)')
+        assert model_based is not None and (q_learning is None or model_based < q_learning)
+
+
 def greedy_ratio(q_values: np.ndarray) -> float:
     """Start value of the greedy policy of a Q-table over the optimal one, on FrozenLake's true model."""
     model = make_env('FrozenLake-v1').model
@@ -110,15 +139,21 @@ def train(launch, tmp_path, algorithm: str) -> float:
     env_node.interrupt()
     arrays, metadata = load_arrays(run / 'policy')
     assert metadata['algorithm'] == algorithm and metadata['steps'] >= BUDGET
-    return greedy_ratio(arrays['q_values'])
+    return arrays
 
 
 @pytest.mark.slow
 def test_model_based_frozenlake_reaches_95_percent_in_fewer_steps_than_q_learning(launch, tmp_path):
-    model_based = train(launch, tmp_path, 'model_based')
-    q_learning = train(launch, tmp_path, 'q_learning')
+    arrays = train(launch, tmp_path, 'model_based')
+    model_based, q_learning = greedy_ratio(arrays['q_values']), greedy_ratio(
+        train(launch, tmp_path, 'q_learning')['q_values'])
     print(f'FrozenLake-v1 4x4 slippery, gamma {GAMMA}, {BUDGET} env steps, seed 3: '
           f'model_based reaches {model_based:.3f} of optimal, q_learning {q_learning:.3f} '
           '(q_learning needs 200k steps in test_closed_loop)')
     assert model_based >= 0.95
     assert q_learning < 0.95
+    # The run through ROS is the seeded in-process run, move for move, so the seeds
+    # compared in-process above speak for it.
+    agent = ModelBased(16, 4, ModelBasedConfig(epsilon_decay_steps=BUDGET // 2, seed=3))
+    run_loop(agent, make_env('FrozenLake-v1', 64), steps=BUDGET, seed=3)
+    np.testing.assert_array_equal(arrays['continuing'], agent.model.continuing)
