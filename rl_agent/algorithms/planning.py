@@ -68,7 +68,10 @@ def value_iteration(
     :param reward: R[s, a].
     :param stopping: ``max_change`` (the largest |V_new - V|) or ``span``
         (max - min of V_new - V, pymdptoolbox's rule).
+    :raises ValueError: for another stopping rule.
     """
+    if stopping not in STOPPING_RULES:
+        raise ValueError(f'stopping = {stopping!r}: must be one of {", ".join(STOPPING_RULES)}')
     num_states, num_actions = reward.shape
     flat = transition.reshape(num_states * num_actions, num_states) if transition.ndim == 3 else transition
     values = np.zeros(num_states) if initial is None else initial.astype(np.float64)
