@@ -84,6 +84,15 @@ def test_policy_search_drops_episodes_begun_under_an_older_theta():
     assert agent.updates == 2
 
 
+def test_policy_search_uses_the_observation_and_a_constant_on_continuous_envs():
+    env = make_env('CartPole-v1', 4)
+    info = EnvInfo('CartPole-v1', 4, env.observation_size, num_actions=env.num_actions)
+    agent = build_policy_search(info, PolicySearchConfig(episodes_per_update=4))
+    assert agent.theta.shape == (env.observation_size + 1, 2)
+    run_loop(agent, env, steps=400, seed=0)
+    assert agent.updates >= 1 and np.abs(agent.theta).sum() > 0
+
+
 def test_policy_search_refuses_finite_differences_on_one_env():
     with pytest.raises(ConfigError, match='num_envs=1'):
         build_policy_search(EnvInfo('hallway', 1, 1, num_actions=2, num_states=11),
