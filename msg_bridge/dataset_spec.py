@@ -871,7 +871,11 @@ def _sample_times(spec: Spec, series: dict[str, Series]) -> np.ndarray:
     start = max(start, int(action[0]))
     stop = max(int(times[-1]) for times in observed)
     step = int(round(spec.period * 1e9))
-    return np.arange(start, stop + 1, step, dtype=np.int64)
+    regular = np.arange(start, stop + 1, step, dtype=np.int64)
+    if spec.terminated is None:
+        return regular
+    flags = series['_terminated']
+    return np.union1d(regular, flags.time[(flags.values[:, 0] != 0) & (flags.time >= start)])
 
 
 def _episode_labels(spec: Spec, series: dict[str, Series], stamps: dict[str, np.ndarray],
@@ -913,9 +917,10 @@ def transitions(spec: Spec | str | Path, bag) -> Transitions:
     episode make a transition whose reward is the reward field summed over
     the messages between them (or its last value, or the expression over the
     next and ``prev_`` columns) and which is terminated when the terminated
-    field was non-zero in between. The last transition of each episode but the
-    bag's last is truncated unless terminated; moves after a terminal one in
-    the same episode are dropped.
+    field was non-zero in between. A terminal state ends its episode (with a
+    period, each terminated message is also a sample time, so the move into
+    it is kept even when the next episode starts before the next tick); the
+    last transition of every other episode but the bag's last is truncated.
 
     :raises BagError: spec paths the bag lacks, or no transitions at all.
     """
@@ -946,23 +951,18 @@ def _assemble(spec: Spec, series: dict[str, Series], stamps: dict[str, np.ndarra
     if len(at) < 2:
         return Transitions.empty(1, 1 if spec.bins is not None else action.shape[1])
     observation = spec.observe(columns)
-    linked = labels[1:] == labels[:-1]
     start, stop = at[:-1], at[1:]
+    terminated = _terminal_moves(spec, series, start, stop) & (labels[1:] == labels[:-1])
+    labels = labels + np.concatenate([[0, 0], np.cumsum(terminated)[:-1]])  # a terminal state ends its episode
+    chosen = labels[1:] == labels[:-1]
     reward = _rewards(spec, series, columns, start, stop)
-    terminated = np.zeros(len(start), dtype=bool)
-    if spec.terminated is not None:
-        flags = series['_terminated']
-        terminated = _sum_between(Series(flags.time, flags.values != 0), start, stop) > 0
-    terminated &= linked
-    chosen = linked & ~_after_terminal(terminated, labels[1:])
-    last = np.concatenate([labels[2:] != labels[1:-1], [False]])
-    truncated = last & ~terminated
+    truncated = np.concatenate([labels[2:] != labels[1:-1], [False]]) & ~terminated
     action_column = spec.action_index(action[:, 0]).astype(np.float64)[:, None] if spec.bins is not None else action
-    _, episode = np.unique(labels[1:], return_inverse=True)
+    _, episode = np.unique(labels[1:][chosen], return_inverse=True)
     return Transitions(
         observation=observation[:-1][chosen], action=action_column[:-1][chosen], reward=reward[chosen],
         next_observation=observation[1:][chosen], terminated=terminated[chosen], truncated=truncated[chosen],
-        env_index=np.zeros(int(chosen.sum()), dtype=np.int64), episode=episode.reshape(-1)[chosen].astype(np.int64),
+        env_index=np.zeros(int(chosen.sum()), dtype=np.int64), episode=episode.reshape(-1).astype(np.int64),
     )
 
 
@@ -979,9 +979,9 @@ def _rewards(spec: Spec, series: dict[str, Series], columns: dict[str, np.ndarra
     return np.broadcast_to(spec.reward_expression(values), (len(start),)).astype(np.float64)
 
 
-def _after_terminal(terminated: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """Moves of an episode that come after its terminal one (the episode had already ended)."""
-    count = np.cumsum(terminated)
-    first = np.concatenate([[True], labels[1:] != labels[:-1]])
-    base = np.maximum.accumulate(np.where(first, count - terminated, 0))
-    return (count - terminated - base) > 0
+def _terminal_moves(spec: Spec, series: dict[str, Series], start: np.ndarray, stop: np.ndarray) -> np.ndarray:
+    """Moves during which the terminated field was non-zero (none without one)."""
+    if spec.terminated is None:
+        return np.zeros(len(start), dtype=bool)
+    flags = series['_terminated']
+    return _sum_between(Series(flags.time, flags.values != 0), start, stop) > 0

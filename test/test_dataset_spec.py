@@ -327,3 +327,21 @@ def test_dataset_spec_big_endian_messages_are_decoded_by_mcap_ros2(tmp_path):
     data = transitions(parse_spec(_spec(observation=['/big.data'])), tmp_path / 'endian')
     np.testing.assert_allclose(data.observation[:, 0], [0.0, 1.5, 3.0, 4.5])
     np.testing.assert_allclose(data.reward, [0.0, 1.0, 2.0, 3.0])  # reward i comes 1 ns after command i
+
+
+def test_dataset_spec_period_keeps_the_move_into_a_terminal_state(tmp_path):
+    """The robot resets 10 ms after its terminal state, long before the next 100 ms sample."""
+    times = _times(100, 1.0)
+    status = [(t + 0.0002, Float64MultiArray(data=[float(t > 0.535), float(abs(t - 0.53) < 1e-9)])) for t in times]
+    bag = _write(tmp_path / 'terminal', {
+        '/odom': ('nav_msgs/msg/Odometry', [(t, _odometry(t)) for t in times]),
+        '/status': ('std_msgs/msg/Float64MultiArray', status),
+        '/cmd_vel': ('geometry_msgs/msg/Twist', [(t + 0.0005, _twist(t, i)) for i, t in enumerate(_times(10, 1.0))]),
+        '/reward': ('std_msgs/msg/Float64', [(t, Float64(data=1.0)) for t in times]),
+    })
+    spec = _spec(episodes={'field': '/status.data[0]', 'terminated': '/status.data[1]'}, sampling={'period': 0.1})
+    data = transitions(parse_spec(spec), bag)
+    assert data.terminated.sum() == 1 and np.unique(data.episode).tolist() == [0, 1]
+    np.testing.assert_allclose(data.next_observation[data.terminated, 0], 0.53)
+    np.testing.assert_allclose(data.observation[data.terminated, 0], 0.5)
+    assert data.observation[data.episode == 1, 0].min() > 0.535 and not data.truncated.any()
