@@ -282,3 +282,20 @@ def test_bag_read_steps_refuses_a_topic_that_is_not_steps(tmp_path):
         read_steps(path, topic='/rl/nothing')
     with pytest.raises(BagError, match='not a step message|Float64MultiArray'):
         read_steps(path, topic=ENV_INFO_TOPIC)
+
+
+def test_bag_writer_and_reader_refuse_the_wrong_state(tmp_path):
+    path = write_bag(tmp_path / 'run', step_rows(3))
+    writer = Writer(tmp_path / 'other')
+    with pytest.raises(BagError, match='not open'):
+        writer.add_topic(STEP_TOPIC, FLOAT_ARRAY)
+    with writer:
+        with pytest.raises(BagError, match='was not added'):
+            writer.write(STEP_TOPIC, b'', 1)
+        with pytest.raises(BagError, match='no Nothing.msg of package std_msgs'):
+            writer.add_topic('/x', 'std_msgs/msg/Nothing')
+    with pytest.raises(BagError, match='writer is closed'):
+        writer.write(STEP_TOPIC, b'', 1)
+    reader = Reader(path)
+    with pytest.raises(BagError, match='reader is new'):
+        next(reader.messages())

@@ -65,8 +65,9 @@ def test_recorder_step_gaps_count_lost_rows_not_repeats():
 @pytest.mark.slow
 def test_recorder_records_a_training_run_without_drops_and_closes_on_sigterm(launch, tmp_path):
     path = tmp_path / 'run'
+    env_sim = launch('env_sim', {'env': 'hallway', 'num_envs': 8, 'seed': 1})
+    env_sim.wait_for('serving', timeout=30)  # env_info was published once, before the recorder existed
     recorder = launch('recorder', {'output': str(path)})
-    launch('env_sim', {'env': 'hallway', 'num_envs': 8, 'seed': 1})
     recorder.wait_for('subscribed to /rl/env_info', timeout=30)
     recorder.wait_for('subscribed to /rl/step', timeout=30)
     learner = launch('learner', {'max_steps': 4_000, 'exit_when_done': True})
