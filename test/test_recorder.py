@@ -133,3 +133,13 @@ def test_recorder_starts_paused_and_obeys_resume_split_pause(launch, tmp_path, r
     assert [t.name for t in meta.topics] == [STEP_TOPIC]
     steps = read_steps(path)
     assert steps.episode.min() > 0  # the first episodes went by while paused
+
+
+def test_recorder_refuses_to_overwrite_a_bag_in_one_line(launch, tmp_path):
+    (tmp_path / 'taken').mkdir()
+    (tmp_path / 'taken' / 'metadata.yaml').write_text('rosbag2_bagfile_information: {}\n')
+    recorder = launch('recorder', {'output': str(tmp_path / 'taken')})
+    recorder.process.wait(timeout=30)
+    assert recorder.process.returncode == 2
+    assert 'taken: exists and is not an empty directory' in recorder.output()
+    assert 'Traceback' not in recorder.output()
