@@ -14,8 +14,6 @@ from __future__ import annotations
 import argparse
 import array
 import json
-import os
-import random
 import sys
 import time
 from pathlib import Path
@@ -25,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from msg_bridge.codec import ACTION_COLUMNS, STEP_COLUMNS  # noqa: E402
 from rl_agent.policy_file import load_arrays  # noqa: E402
-from rl_agent.processes import NodeProcess  # noqa: E402
+from rl_agent.processes import NodeProcess, local_ros_environment  # noqa: E402
 
 ENV = 'FrozenLake-v1'
 STEP_WIDTH = len(STEP_COLUMNS) + 2  # action[1] + obs[1]
@@ -77,17 +75,8 @@ def ping_pong(role: str, num_envs: int, seconds: float) -> None:
     rclpy.try_shutdown()
 
 
-def environment() -> dict[str, str]:
-    env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = str(random.randint(1, 100))
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    env['PYTHONUNBUFFERED'] = '1'
-    return env
-
-
 def bare_rate(num_envs: int, seconds: float, out: Path) -> float:
-    env = environment()
+    env = local_ros_environment(fresh_domain=True)
     script = [sys.executable, __file__, '--role']
     pong = NodeProcess([*script, 'pong', '--num-envs', str(num_envs), '--seconds', str(seconds)], env,
                        out / f'pong_{num_envs}.log')
@@ -103,7 +92,7 @@ def bare_rate(num_envs: int, seconds: float, out: Path) -> float:
 
 def loop_rate(num_envs: int, seconds: float, guess: float, out: Path) -> float:
     """Env steps/s of env_sim + learner, sized to run about ``seconds``."""
-    env = environment()
+    env = local_ros_environment(fresh_domain=True)
     steps = max(int(guess * seconds), num_envs * 50)
     policy = out / f'q_{num_envs}'
     nodes = [

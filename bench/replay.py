@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import sys
 import tempfile
 import time
@@ -32,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from msg_bridge.transitions import Transitions  # noqa: E402
-from rl_agent.processes import NodeProcess  # noqa: E402
+from rl_agent.processes import NodeProcess, local_ros_environment  # noqa: E402
 from rl_agent.replay_store import ReplayStore  # noqa: E402
 
 OBSERVATION_SIZE, ACTION_SIZE = 4, 1
@@ -105,15 +104,6 @@ def in_process(capacity: int) -> dict:
     }
 
 
-def environment() -> dict[str, str]:
-    env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = str(random.randint(1, 100))
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    env['PYTHONUNBUFFERED'] = '1'
-    return env
-
-
 def batches_per_second(client, executor, in_flight: int, seconds: float) -> float:
     """Keep ``in_flight`` requests outstanding for ``seconds``; replies received per second."""
     deadline = time.monotonic() + seconds
@@ -126,7 +116,7 @@ def batches_per_second(client, executor, in_flight: int, seconds: float) -> floa
 
 def over_ros(stored: int, seconds: float, logs: Path) -> dict:
     """Mini-batches/s served by a replay_buffer process to this one."""
-    os.environ.update(environment())
+    os.environ.update(local_ros_environment(fresh_domain=True))
     import rclpy
     from rclpy.experimental import EventsExecutor
 

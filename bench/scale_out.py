@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import sys
 import time
 from pathlib import Path
@@ -21,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rl_agent.policy_file import load_arrays  # noqa: E402
-from rl_agent.processes import NodeProcess  # noqa: E402
+from rl_agent.processes import NodeProcess, local_ros_environment  # noqa: E402
 
 ENVS_PER_NODE = 256
 TICKS = os.sysconf('SC_CLK_TCK')
@@ -32,17 +31,8 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / TICKS  # utime + stime
 
 
-def environment() -> dict[str, str]:
-    env = dict(os.environ)
-    env['ROS_DOMAIN_ID'] = str(random.randint(1, 100))
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    env['PYTHONUNBUFFERED'] = '1'
-    return env
-
-
 def run(env_nodes: int, seconds: float, out: Path) -> dict:
-    ros = environment()
+    ros = local_ros_environment(fresh_domain=True)
     policy = out / f'q_{env_nodes}'
     envs = [NodeProcess.node('env_sim', {'env': 'FrozenLake-v1', 'num_envs': ENVS_PER_NODE,
                                          'first_env_index': k * ENVS_PER_NODE, 'seed': k}, ros, out)

@@ -13,8 +13,6 @@ start-state values of the online policy, the fitted one and the optimum
 from __future__ import annotations
 
 import argparse
-import os
-import random
 import shutil
 import sys
 import time
@@ -26,23 +24,13 @@ from rl_agent.algorithms.planning import evaluate_policy, greedy, start_value, v
 from rl_agent.fitted_q import load_dataset
 from rl_agent.fitted_q import train as fit_bag
 from rl_agent.policy_file import load_arrays
-from rl_agent.processes import NodeProcess
+from rl_agent.processes import NodeProcess, local_ros_environment
 from rl_env_sim.envs import make_env
 
 __all__ = ['main']
 
 ENV = 'FrozenLake-v1'
 GAMMA = 0.99
-
-
-def demo_environment() -> dict[str, str]:
-    """Keep the demo's DDS traffic on this machine, on a domain of its own unless one is set."""
-    environment = dict(os.environ)
-    environment.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 100)))
-    environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    environment.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    environment['PYTHONUNBUFFERED'] = '1'
-    return environment
 
 
 def exact_report(q_values) -> tuple[float, float]:
@@ -89,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--steps', type=int, default=200_000)
     options = parser.parse_args(argv)
     options.out.mkdir(parents=True, exist_ok=True)
-    environment = demo_environment()
+    environment = local_ros_environment()
     print(f'training Q-learning on {ENV} x{options.num_envs} through ROS 2 '
           f'(domain {environment["ROS_DOMAIN_ID"]}), logs in {options.out}/', flush=True)
     started = time.monotonic()

@@ -18,8 +18,6 @@ import argparse
 import dataclasses
 import functools
 import json
-import os
-import random
 import sys
 import time
 from pathlib import Path
@@ -278,16 +276,6 @@ def evaluate(policy_dir: str | Path, bags: list[str], *, episodes: int = 200, se
     return report
 
 
-def ros_environment() -> dict[str, str]:
-    """This machine only, on a domain of its own unless ROS_DOMAIN_ID is set."""
-    environment = dict(os.environ)
-    environment.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 100)))
-    environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    environment.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
-    environment['PYTHONUNBUFFERED'] = '1'
-    return environment
-
-
 def _parameter(value):
     """A float as ``-p name:=value`` parses back to a float (YAML reads ``1e-06`` as a string)."""
     return np.format_float_positional(value, trim='0') if isinstance(value, float) else value
@@ -304,11 +292,11 @@ def online(env: str, num_envs: int, steps: int, config: FittedQConfig, out: str 
     Then ``train`` fits the recorded bag offline into ``out/offline``.
     Returns both policies' evaluations on the sim env.
     """
-    from rl_agent.processes import NodeProcess, wait_until
+    from rl_agent.processes import NodeProcess, local_ros_environment, wait_until
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    environment, bag_path, policy_path = ros_environment(), out / 'bag', out / 'online_policy'
+    environment, bag_path, policy_path = local_ros_environment(), out / 'bag', out / 'online_policy'
     learner_parameters = {
         'algorithm': 'fitted_q', 'mode': 'train', 'policy_path': str(policy_path), 'max_steps': steps,
         'exit_when_done': True, 'log_every': 50,

@@ -10,6 +10,8 @@ left behind.
 from __future__ import annotations
 
 import itertools
+import os
+import random
 import re
 import shutil
 import signal
@@ -19,7 +21,22 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ['NodeProcess', 'wait_until', 'executable']
+__all__ = ['NodeProcess', 'wait_until', 'executable', 'local_ros_environment']
+
+
+def local_ros_environment(fresh_domain: bool = False) -> dict[str, str]:
+    """The environment for nodes started from here: DDS kept on this machine.
+
+    :param fresh_domain: a random domain even when ROS_DOMAIN_ID is set (a
+        benchmark must not meet other nodes); else only when it is unset.
+    """
+    environment = dict(os.environ)
+    if fresh_domain or 'ROS_DOMAIN_ID' not in environment:
+        environment['ROS_DOMAIN_ID'] = str(random.randint(1, 100))
+    environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    environment.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    environment['PYTHONUNBUFFERED'] = '1'
+    return environment
 
 
 def executable(name: str) -> str:
