@@ -345,3 +345,50 @@ def test_dataset_spec_period_keeps_the_move_into_a_terminal_state(tmp_path):
     np.testing.assert_allclose(data.next_observation[data.terminated, 0], 0.53)
     np.testing.assert_allclose(data.observation[data.terminated, 0], 0.5)
     assert data.observation[data.episode == 1, 0].min() > 0.535 and not data.truncated.any()
+
+
+JOINT_STATE = '''std_msgs/Header header
+string[] name
+float64[] position
+float64[] velocity
+float64[] effort
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+'''
+
+
+def test_dataset_spec_reads_a_type_that_is_not_installed_from_another_writer(tmp_path):
+    """sensor_msgs/JointState is not installed here: its schema in the file is all the reader needs.
+
+    The bare .mcap comes from mcap_ros2's own writer, and the joint names change
+    length, which moves the position array in every other message.
+    """
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    path = tmp_path / 'joints.mcap'
+    writer = Ros2Writer(str(path))
+    joints = writer.register_msgdef('sensor_msgs/msg/JointState', JOINT_STATE)
+    command = writer.register_msgdef('geometry_msgs/msg/Twist', 'geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 '
+                                    'angular\n' + '=' * 80 + '\nMSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\n'
+                                    'float64 z\n')
+    positions = np.arange(80.0).reshape(10, 8)
+    for i, row in enumerate(positions):
+        message = {'header': {'stamp': {'sec': i, 'nanosec': 0}, 'frame_id': 'base'},
+                   'name': [f'joint{j}' + 'x' * (i % 2) for j in range(8)], 'position': row.tolist(),
+                   'velocity': [], 'effort': []}
+        writer.write_message('/joint_states', joints, message, log_time=START + i * SECOND)
+        writer.write_message('/cmd_vel', command, {'linear': {'x': 0.0, 'y': 0.0, 'z': 0.0},
+                                                  'angular': {'x': 0.0, 'y': 0.0, 'z': float(i % 2)}},
+                            log_time=START + i * SECOND + 1)
+    writer.finish()
+    spec = _spec(observation=['/joint_states.position[0:6]', '/joint_states.header.stamp.sec'],
+                 action={'field': '/cmd_vel.angular.z', 'bins': [0.0, 1.0]}, reward={'expression': '0'})
+    data = transitions(parse_spec(spec), path)
+    np.testing.assert_array_equal(data.observation[:, :6], positions[:-1, :6])
+    np.testing.assert_array_equal(data.observation[:, 6], np.arange(9))
+    np.testing.assert_array_equal(data.action[:, 0], np.arange(9) % 2)
+    with pytest.raises(BagError, match=r'/joint_states.velocity\[0:2\]: the message at log time 1000000000000 ns '
+                                       r'has 0 values there, the path needs 2'):
+        transitions(parse_spec({**spec, 'observation': ['/joint_states.velocity[0:2]']}), path)
