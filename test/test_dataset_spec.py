@@ -237,6 +237,12 @@ def test_dataset_spec_short_sequence_names_the_message(tmp_path):
     ({'observation': [{'d': 'x.real'}]}, r'uses Attribute'),
     ({'observation': [{'d': '"text"'}]}, r'only numbers'),
     ({'observation': [{'d': 'x[0]'}]}, r'uses Subscript'),
+    ({'action': {'field': '/cmd_vel.angular.z', 'bins': ['left', 'right']}}, r"action.bins\[0\]: expected a number, "
+                                                                           r"got 'left'"),
+    ({'sampling': {'period': 'fast'}}, r"sampling.period: expected a number, got 'fast'"),
+    ({'episodes': {'topic': 3}}, r'episodes.topic: expected a topic name, got 3'),
+    ({'observation': [3]}, r'observation\[0\]: expected a field path'),
+    ({'reward': ['x']}, r"reward: expected a mapping, got \['x'\]"),
 ])
 def test_dataset_spec_invalid_spec_names_the_key(override, message):
     document = _spec(**override)
