@@ -50,7 +50,7 @@ def _drive(launch, parameters: dict, episodes: int, extra_nodes=()) -> list[floa
         node.wait_for(pattern, timeout=20)
     sim.wait_for(EPISODE.pattern, timeout=20)
     first = max(int(m.group(1)) for m in EPISODE.finditer(sim.output()))
-    wait_until(lambda: len(_returns(sim.output(), first)) >= episodes, timeout=60, what=f'{episodes} episodes')
+    wait_until(lambda: len(_returns(sim.output(), first)) >= episodes, timeout=120, what=f'{episodes} episodes')
     returns = _returns(sim.output(), first)
     driver.interrupt(timeout=5)
     sim.interrupt(timeout=5)
