@@ -708,6 +708,8 @@ _SIZES = {'bool': 1, 'byte': 1, 'char': 1, 'int8': 1, 'uint8': 1, 'int16': 2, 'u
 _DTYPES = {'bool': '?', 'byte': 'u1', 'char': 'u1', 'int8': 'i1', 'uint8': 'u1', 'int16': '<i2', 'uint16': '<u2',
            'int32': '<i4', 'uint32': '<u4', 'float32': '<f4', 'int64': '<i8', 'uint64': '<u8', 'float64': '<f8'}
 _CDR_LE = b'\x00\x01'
+SHARED_LAYOUTS = 64
+"""Layouts looked for among all of a chunk's messages of a topic; past these, each message is walked alone."""
 
 
 class _Unsupported(Exception):
@@ -798,7 +800,7 @@ def _cdr_columns(records: np.ndarray, starts: np.ndarray, sizes: np.ndarray, log
     """
     type_name, definitions = topic_types
     columns = {name: np.empty((len(starts), width)) for name, (_, width) in paths.items()}
-    pending = np.arange(len(starts))
+    pending, layouts = np.arange(len(starts)), 0
     while len(pending):
         first = int(pending[0])
         begin = int(starts[first])
@@ -808,12 +810,16 @@ def _cdr_columns(records: np.ndarray, starts: np.ndarray, sizes: np.ndarray, log
         walker = _Walker(data, definitions)
         walker.message(_short(type_name), 4, ())
         leaves = {name: _leaf(walker, path, width, int(log_times[first])) for name, (path, width) in paths.items()}
-        same = pending[sizes[pending] == sizes[first]]
-        same = same[_same_layout(records, starts[same], begin, walker.lengths)]
+        if layouts < SHARED_LAYOUTS:
+            match = sizes[pending] == sizes[first]
+            match[match] = _same_layout(records, starts[pending[match]], begin, walker.lengths)
+            same, pending = pending[match], pending[~match]
+        else:  # a layout per message (a counter in a string, say): no more searching for matches
+            same, pending = pending[:1], pending[1:]
+        layouts += 1
         for name, (offset, base, width) in leaves.items():
             picked = gather(records, starts[same] + offset, _SIZES[base] * width)
             columns[name][same] = np.ascontiguousarray(picked).view(_DTYPES[base]).reshape(len(same), width)
-        pending = np.setdiff1d(pending, same, assume_unique=True)
     return columns
 
 

@@ -271,9 +271,9 @@ def test_dataset_spec_fast_path_matches_mcap_ros2_on_changing_layouts(tmp_path):
     """Frame ids and sequences of changing lengths move every later field: each layout is read right."""
     rng = np.random.default_rng(0)
     odometry, arrays = [], []
-    for i, t in enumerate(_times(50, 1.0)):
+    for i, t in enumerate(_times(100, 1.0)):
         msg = _odometry(t)
-        msg.header.frame_id = 'o' * int(rng.integers(0, 9))
+        msg.header.frame_id = 'o' * int(rng.integers(0, 9)) if i < 50 else 'o' * i  # then a layout per message
         msg.child_frame_id = 'b' * (i % 5)
         odometry.append((t, msg))
         array = Float64MultiArray(data=list(rng.normal(size=int(rng.integers(3, 7)))))
@@ -281,7 +281,7 @@ def test_dataset_spec_fast_path_matches_mcap_ros2_on_changing_layouts(tmp_path):
         arrays.append((t, array))
     bag = _write(tmp_path / 'layouts', {
         '/odom': ('nav_msgs/msg/Odometry', odometry), '/arr': ('std_msgs/msg/Float64MultiArray', arrays),
-        '/cmd_vel': ('geometry_msgs/msg/Twist', [(t + 0.001, _twist(t, 0)) for t in _times(50, 1.0)]),
+        '/cmd_vel': ('geometry_msgs/msg/Twist', [(t + 0.001, _twist(t, 0)) for t in _times(100, 1.0)]),
         '/reward': ('std_msgs/msg/Float64', [(0.0, Float64())]),
     })
     spec = parse_spec(_spec(observation=['/odom.twist.twist.linear.x', '/odom.pose.covariance[3:5]',
