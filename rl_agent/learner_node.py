@@ -69,6 +69,7 @@ class LearnerNode(Node):
         self.info: EnvInfo | None = None
         self.env_limit = 0  # one past the highest env index of the env nodes heard of
         self.early_step: Float64MultiArray | None = None
+        self.answers: dict[int, tuple[bytes, Float64MultiArray]] = {}  # last answer per env node (first env)
         self.builder: TransitionBuilder | None = None
         self.stats = EpisodeStats()
         self.done = False
@@ -141,15 +142,25 @@ class LearnerNode(Node):
         if self.first_step is None:
             self.first_step = time.monotonic()
         transitions, new = self.builder.add(batch.rows)
+        if not new.any() and self.answer_again(batch):
+            return
         if self.training:
             self.agent.update(transitions)
         actions = self.agent.act(batch.observation, explore=self.training)
-        self.action_publisher.publish(encode_action(
-            ActionBatch(batch.env_index, batch.episode, batch.step, actions)
-        ))
+        answer = encode_action(ActionBatch(batch.env_index, batch.episode, batch.step, actions))
+        self.answers[int(batch.env_index[0]) if len(batch) else -1] = (batch.rows[:, :3].tobytes(), answer)
+        self.action_publisher.publish(answer)
         if self.replay is not None and self.training:
             self.replay.request(self.config.replay_updates)
         self.account(transitions, new, batch)
+
+    def answer_again(self, batch) -> bool:
+        """A step env_sim sent again gets the answer already given, so no random draw depends on timing."""
+        known = self.answers.get(int(batch.env_index[0]) if len(batch) else -1)
+        if known is None or known[0] != batch.rows[:, :3].tobytes():
+            return False
+        self.action_publisher.publish(known[1])
+        return True
 
     def on_replay_batch(self, transitions: Transitions) -> None:
         """Learn from a replayed mini-batch without counting it as env steps.

@@ -77,16 +77,6 @@ def test_model_based_hallway_learns_to_go_right(planner):
         assert learned == pytest.approx(optimal)
 
 
-def test_model_based_answers_a_resent_step_with_the_same_actions():
-    agent = ModelBased(16, 4, ModelBasedConfig(epsilon_start=1.0, epsilon_decay_steps=10**6))
-    observation = np.zeros((64, 1))
-    first = agent.act(observation)
-    agent.update(Transitions.empty(1))  # the resent step brings no new move
-    np.testing.assert_array_equal(agent.act(observation), first)
-    agent.update(moves([(0, 1, 0.0, 4, False)]))
-    assert not np.array_equal(agent.act(observation), first)  # a new step draws anew
-
-
 def test_model_based_state_round_trips_through_load_state():
     env = make_env('FrozenLake-v1', 16)
     agent = ModelBased(env.num_states, env.num_actions, ModelBasedConfig(seed=2))

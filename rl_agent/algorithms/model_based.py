@@ -27,7 +27,7 @@ from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.planning import expectimax, value_iteration
 from rl_agent.algorithms.q_learning import epsilon_greedy
 
-__all__ = ['ModelBasedConfig', 'ModelBased', 'CountModel', 'AnswerCache']
+__all__ = ['ModelBasedConfig', 'ModelBased', 'CountModel']
 
 
 @dataclass
@@ -80,36 +80,6 @@ class CountModel:
         return np.divide(self.reward_sum, visits, out=np.zeros_like(visits), where=visits > 0)
 
 
-class AnswerCache:
-    """The same answer to a step asked again, so a run through ROS is the run in-process.
-
-    env_sim sends its current step again when a subscriber joins or an answer
-    is late; the learner then calls ``update`` with no new moves and ``act`` on
-    the same rows. Drawing fresh random actions for that repeat would shift the
-    generator by a timing accident; returning the answer already given keeps
-    the seeded run reproducible (DESIGN rule 8).
-    """
-
-    def __init__(self) -> None:
-        self.last: tuple[np.ndarray, bool, np.ndarray] | None = None
-
-    def moved(self, count: int) -> None:
-        """Forget the answer once an update brings new moves."""
-        if count:
-            self.last = None
-
-    def get(self, observation: np.ndarray, explore: bool) -> np.ndarray | None:
-        if self.last is None:
-            return None
-        asked, explored, answer = self.last
-        same = explored == explore and asked.shape == observation.shape and np.array_equal(asked, observation)
-        return answer.copy() if same else None
-
-    def put(self, observation: np.ndarray, explore: bool, answer: np.ndarray) -> np.ndarray:
-        self.last = (observation.copy(), explore, answer.copy())
-        return answer
-
-
 class ModelBased:
     """Counts-based model learner over a discrete state index (observation column 0)."""
 
@@ -121,7 +91,6 @@ class ModelBased:
         self.planned_at = 0
         self.plans = 0
         self.q_values: np.ndarray | None = None
-        self.answers = AnswerCache()
         self._plan()
 
     @property
@@ -156,19 +125,14 @@ class ModelBased:
         return self.q_values[states]
 
     def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
-        repeated = self.answers.get(observation, explore)
-        if repeated is not None:
-            return repeated
         states = self.states(observation)
         unique, inverse = np.unique(states, return_inverse=True)
         q_values = self.planned_q(unique)[inverse]
-        actions = epsilon_greedy(q_values, self.epsilon if explore else 0.0, self.rng)
-        return self.answers.put(observation, explore, actions)
+        return epsilon_greedy(q_values, self.epsilon if explore else 0.0, self.rng)
 
     def update(self, batch: Transitions) -> dict[str, float]:
         """Count the moves; plan again once ``replan_every`` steps have passed since the last plan."""
         self.steps += len(batch)
-        self.answers.moved(len(batch))
         if len(batch):
             self.model.add(self.states(batch.observation), batch.action[:, 0].astype(np.int64), batch.reward,
                            self.states(batch.next_observation), batch.terminated)

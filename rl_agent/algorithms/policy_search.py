@@ -17,8 +17,8 @@ the discounted return, chosen by ``estimator``:
   random Gaussian directions when there are many parameters.
 
 Episodes are rebuilt from the transitions' env index and episode id, as they
-arrive through ROS; a step sent again gets the answer already given
-(``AnswerCache``). Only episodes run wholly under the current theta count:
+arrive through ROS (a step sent again never reaches the agent: the learner
+node answers it with the message it already sent). Only episodes run wholly under the current theta count:
 after an update, each env's episode in progress is dropped. ``act`` reads
 row i of its observation as env i, the order in which env_sim publishes a
 batch, so env i runs the perturbation it was given.
@@ -35,7 +35,6 @@ from msg_bridge.codec import EnvInfo
 from msg_bridge.config import option, validate
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
-from rl_agent.algorithms.model_based import AnswerCache
 
 __all__ = ['PolicySearchConfig', 'PolicySearch', 'Features', 'softmax', 'build_policy_search']
 
@@ -107,7 +106,6 @@ class PolicySearch:
         self.fresh_from = np.zeros(num_envs, dtype=np.int64)
         self.pairs = num_envs // 2
         self.directions = self._draw_directions()
-        self.answers = AnswerCache()
 
     @property
     def parameters(self) -> int:
@@ -144,19 +142,15 @@ class PolicySearch:
         """Sample from the (perturbed, in finite differences) policy; greedy on theta without exploring."""
         if not explore:
             return np.argmax(self.features(observation) @ self.theta, axis=1)
-        repeated = self.answers.get(observation, explore)
-        if repeated is not None:
-            return repeated
         perturbed = self.config.estimator == 'finite_difference'
         probabilities = self.probabilities(observation, self._row_theta(len(observation)) if perturbed else None)
         draw = self.rng.random(len(observation))[:, None]
         actions = np.minimum((draw >= probabilities.cumsum(axis=1)).sum(axis=1), self.num_actions - 1)
-        return self.answers.put(observation, explore, actions)
+        return actions
 
     def update(self, batch: Transitions) -> dict[str, float]:
         """File the moves into episodes; take a gradient step once enough whole episodes are in."""
         self.steps += len(batch)
-        self.answers.moved(len(batch))
         for row in range(len(batch)):
             self._record(batch, row)
         if not self._ready():
