@@ -15,7 +15,8 @@ same data set ``msg_bridge.bag.transitions`` makes of a step topic.
 
 Everything is checked before a message is read: a spec key, a topic the bag
 lacks, a field its type lacks, a path that ends on a string or a message,
-each raise an error naming what is wrong. Expressions are parsed with
+each raise an error naming what is wrong (``ConfigError`` for the spec
+itself, ``BagError`` for what the bag lacks). Expressions are parsed with
 ``ast`` and only arithmetic, comparisons, numbers, names and a few numpy
 functions are allowed: nothing is ever evaluated as Python. Field extraction
 works the same on messages decoded from a bag (``mcap_ros2``) and on live
