@@ -29,7 +29,7 @@ def test_learner_answers_a_repeated_step_with_the_answer_it_already_gave(launch,
     for expected, (episode, what) in enumerate([(7, 'a new step'), (7, 'the same step again'),
                                                 (8, 'a new episode in the same state')], start=1):
         steps.publish(first_steps(64, episode))
-        probe.spin_until(lambda: len(answers) >= expected, 10, f'the answer to {what}')
+        probe.spin_until(lambda count=expected: len(answers) >= count, 10, f"the answer to {what}")
     first, repeat, fresh = (answer.action[:, 0] for answer in answers)
     np.testing.assert_array_equal(repeat, first)  # no new random draw for a repeat
     assert not np.array_equal(fresh, first)  # 64 fair coin flips: equal by chance with p = 2**-64
