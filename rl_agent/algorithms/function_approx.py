@@ -26,7 +26,7 @@ from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.features import FEATURE_KINDS, Features, OneHot, Polynomial, Scaled, TileCoding, parse_bounds
 from rl_agent.algorithms.mlp import MLP, make_optimizer
-from rl_agent.algorithms.q_learning import epsilon_greedy
+from rl_agent.algorithms.q_learning import epsilon_greedy, linear_epsilon
 from rl_agent.replay_store import ReplayStore
 
 __all__ = ['QApproxConfig', 'QApprox', 'bellman_target', 'build_q_approx', 'make_features']
@@ -119,11 +119,7 @@ class QApprox:
 
     @property
     def epsilon(self) -> float:
-        config = self.config
-        if config.epsilon_decay_steps == 0:
-            return config.epsilon_end
-        fraction = min(1.0, self.steps / config.epsilon_decay_steps)
-        return config.epsilon_start + fraction * (config.epsilon_end - config.epsilon_start)
+        return linear_epsilon(self.config, self.steps)
 
     def q_values(self, observation: np.ndarray) -> np.ndarray:
         """(N, A) action values of the online network."""

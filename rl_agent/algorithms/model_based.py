@@ -25,7 +25,7 @@ import numpy as np
 from msg_bridge.config import option, validate
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.planning import expectimax, value_iteration
-from rl_agent.algorithms.q_learning import epsilon_greedy
+from rl_agent.algorithms.q_learning import epsilon_greedy, linear_epsilon
 
 __all__ = ['ModelBasedConfig', 'ModelBased', 'CountModel']
 
@@ -95,11 +95,7 @@ class ModelBased:
 
     @property
     def epsilon(self) -> float:
-        config = self.config
-        if config.epsilon_decay_steps == 0:
-            return config.epsilon_end
-        fraction = min(1.0, self.steps / config.epsilon_decay_steps)
-        return config.epsilon_start + fraction * (config.epsilon_end - config.epsilon_start)
+        return linear_epsilon(self.config, self.steps)
 
     @staticmethod
     def states(observation: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import numpy as np
 from msg_bridge.config import generator, option, validate
 from msg_bridge.transitions import Transitions
 
-__all__ = ['QLearningConfig', 'QLearning', 'epsilon_greedy']
+__all__ = ['QLearningConfig', 'QLearning', 'epsilon_greedy', 'linear_epsilon']
 
 
 @dataclass
@@ -49,6 +49,18 @@ def epsilon_greedy(q_values: np.ndarray, epsilon: float, rng: np.random.Generato
     return actions
 
 
+def linear_epsilon(config, steps: int) -> float:
+    """The exploration rate after ``steps`` env steps of a linear decay.
+
+    ``config`` has ``epsilon_start``, ``epsilon_end`` and ``epsilon_decay_steps``
+    (0: ``epsilon_end`` from the start), as every epsilon-greedy learner's does.
+    """
+    if config.epsilon_decay_steps == 0:
+        return config.epsilon_end
+    fraction = min(1.0, steps / config.epsilon_decay_steps)
+    return config.epsilon_start + fraction * (config.epsilon_end - config.epsilon_start)
+
+
 class QLearning:
     """Q-table learner over a discrete state index (observation column 0)."""
 
@@ -60,11 +72,7 @@ class QLearning:
 
     @property
     def epsilon(self) -> float:
-        config = self.config
-        if config.epsilon_decay_steps == 0:
-            return config.epsilon_end
-        fraction = min(1.0, self.steps / config.epsilon_decay_steps)
-        return config.epsilon_start + fraction * (config.epsilon_end - config.epsilon_start)
+        return linear_epsilon(self.config, self.steps)
 
     @staticmethod
     def states(observation: np.ndarray) -> np.ndarray:
