@@ -53,6 +53,7 @@ def test_kill_9_of_replay_buffer_and_recorder_keeps_the_rest_running_and_the_bag
         'gamma': GAMMA, 'replay': True, 'replay_updates': 1, 'log_every': 100,
     })
     learner.wait_for(r'steps=[3-9]\d{4} ', timeout=120)
+    replay.wait_for(r'persisted 1000 transitions', timeout=60)
 
     replay.process.send_signal(signal.SIGKILL)
     recorder.process.send_signal(signal.SIGKILL)
