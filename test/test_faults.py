@@ -11,13 +11,16 @@ from msg_bridge.bag import read_steps
 from rl_agent.policy_file import load_arrays
 
 ENV = {'env': 'FrozenLake-v1', 'num_envs': 64, 'resend_period': 0.2}
+# A kill makes the run depend on timing, so it is not the seeded run of test_closed_loop; with a
+# constant step size of 0.1 the greedy policy at the last step is then suboptimal in about a third
+# of the runs (seen here), 0.05 gives a stable one.
 
 
 @pytest.mark.slow
 def test_kill_9_of_env_and_learner_mid_training_still_reaches_95_percent(launch, tmp_path):
     learner_parameters = {
         'policy_path': str(tmp_path / 'policy'), 'max_steps': 200_000, 'epsilon_decay_steps': 50_000,
-        'gamma': GAMMA, 'checkpoint_every': 20_000, 'log_every': 100,
+        'gamma': GAMMA, 'checkpoint_every': 20_000, 'log_every': 100, 'alpha': 0.05,
     }
     env = launch('env_sim', ENV)
     learner = launch('learner', learner_parameters)
