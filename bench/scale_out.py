@@ -40,7 +40,7 @@ def run(env_nodes: int, seconds: float, out: Path) -> dict:
     learner = NodeProcess.node('learner', {'policy_path': str(policy), 'log_every': 10**9, 'resume': False},
                                ros, out)
     try:
-        learner.wait_for(r'train: q_learning', timeout=60)
+        learner.wait_for(r'train: q_learning on ', timeout=60)
         for node in envs:
             node.wait_for('serving', timeout=30)
         warm = time.monotonic() + 2.0

@@ -89,6 +89,7 @@ class LearnerNode(Node):
         if self.config.replay and self.config.mode == 'train':
             self.replay = ReplayClient(self, self.on_replay_batch, batch_size=self.config.replay_batch_size,
                                        max_pending=max(1, 4 * self.config.replay_updates), qos_depth=depth)
+        self.get_logger().info(f'{self.config.mode}: {self.config.algorithm}, waiting for {ENV_INFO_TOPIC}')
 
     @property
     def training(self) -> bool:

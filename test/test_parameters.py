@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
+from launch import NodeProcess, executable
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParameters
 
@@ -49,3 +51,22 @@ def test_set_parameters_at_run_time_is_rejected_and_changes_nothing(launch, prob
     assert all('read-only' in result.reason for result in results)
     values = probe.call(GetParameters, '/learner/get_parameters', GetParameters.Request(names=['gamma', 'alpha']))
     assert [value.double_value for value in values.values] == [0.9, 0.1]
+
+
+@pytest.mark.parametrize('name', ['env_sim', 'learner', 'replay_buffer', 'recorder'])
+def test_each_shipped_params_file_starts_its_node(name, ros_env, tmp_path):
+    config = Path(__file__).resolve().parents[1] / 'config' / f'{name}.yaml'
+    overrides = {'learner': 'policy_path', 'replay_buffer': 'persist_path', 'recorder': 'output'}
+    command = [executable(name), '--ros-args', '--params-file', str(config)]
+    if name in overrides:
+        command += ['-p', f'{overrides[name]}:={tmp_path / "out"}']
+    node = NodeProcess(command, ros_env, tmp_path / f'{name}.log')
+    try:
+        expected = {'env_sim': r'serving \{"env": "FrozenLake-v1", "num_envs": 64',
+                    'learner': 'train: q_learning, waiting for /rl/env_info',
+                    'replay_buffer': 'ready: capacity 1000', 'recorder': 'recording to'}
+        node.wait_for(expected[name], timeout=30)
+        node.interrupt(timeout=5)
+        assert node.process.returncode == 0, node.output()
+    finally:
+        node.stop()
