@@ -12,7 +12,7 @@ EXECUTABLES = {
     'bag': 'msg_bridge.bag_cli:main',
     'fitted_q': 'rl_agent.fitted_q:main',
     'robot_sim': 'rl_env_sim.robot_sim:main',
-    'spec_policy': 'rl_agent.spec_policy_node:main',
+    'spec_bridge': 'msg_bridge.spec_bridge_node:main',
 }
 
 setup(

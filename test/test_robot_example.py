@@ -42,18 +42,26 @@ def test_diff_drive_heuristic_reaches_goals_random_turns_do_not():
 
 
 def _drive(launch, parameters: dict, episodes: int, extra_nodes=()) -> list[float]:
-    """Run robot_sim under spec_policy until ``episodes`` more episodes finish; their returns."""
+    """Run robot_sim, spec_bridge and a learner until ``episodes`` more episodes finish; their returns.
+
+    Without ``policy_path`` the learner acts uniformly at random (fitted-Q that never refits):
+    the behaviour policy. With it, the learner serves the fitted policy in eval mode.
+    """
     sim = launch('robot_sim', {'rate': 100.0, **parameters.pop('sim', {})})
-    driver = launch('spec_policy', {'spec': str(SPEC), **parameters})
-    driver.wait_for(r'connected', timeout=20)
+    bridge = launch('spec_bridge', {'spec': str(SPEC)})
+    policy = parameters.pop('policy_path', None)
+    learner_mode = {'mode': 'eval', 'policy_path': f'{policy}/policy'} if policy else {'refit_every': 10**9}
+    driver = launch('learner', {'algorithm': 'fitted_q', 'log_every': 10**6, **learner_mode, **parameters})
+    bridge.wait_for(r'connected', timeout=20)
+    driver.wait_for(r'on spec:', timeout=20)
     for node, pattern in extra_nodes:
         node.wait_for(pattern, timeout=20)
     sim.wait_for(EPISODE.pattern, timeout=20)
     first = max(int(m.group(1)) for m in EPISODE.finditer(sim.output()))
     wait_until(lambda: len(_returns(sim.output(), first)) >= episodes, timeout=120, what=f'{episodes} episodes')
     returns = _returns(sim.output(), first)
-    driver.interrupt(timeout=5)
-    sim.interrupt(timeout=5)
+    for node in (driver, bridge, sim):
+        node.interrupt(timeout=5)
     return returns
 
 

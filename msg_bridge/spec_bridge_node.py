@@ -1,0 +1,151 @@
+"""The spec_bridge node: a robot on its own topics, seen by the learner as an env on the step topic.
+
+The learner speaks ``/rl/step`` and ``/rl/action``; a robot speaks Odometry,
+Twist and whatever else. With the dataset spec a policy was fitted from
+(``fitted_q train --spec``), this node translates both ways, so the
+ordinary learner node serves (or trains) on the robot:
+
+- every message of the trigger topic (the first observation topic by
+  default) becomes one step row of env 0: the spec's observation of the
+  latest message of each topic, and the action that led there;
+- every action row that answers the newest step answered so far becomes one
+  command on the spec's action topic: that bin's value in the action field,
+  the spec's ``fixed`` values in the others. The robot does not wait for the
+  learner, so an answer may come a step or two late; it still drives the
+  robot, and the rows that follow name it as the action that led there.
+  Until the first answer arrives every trigger message is sent as step 0
+  again (with its fresh observation), so a learner that joins late is fed.
+
+It publishes an EnvInfo (``env: spec:<file>``, discrete actions = the bins)
+on ``/rl/env_info``. Live reward and episode ends are the robot's business
+here: rows carry reward 0 and one long episode, which is all a serving
+(eval) learner or a behaviour policy needs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray, String
+
+from msg_bridge.codec import EnvInfo, StepBatch, decode_action, encode_env_info, encode_step
+from msg_bridge.config import option, validate
+from msg_bridge.dataset_spec import fill_command, live_observation, load_spec
+from msg_bridge.drops import DropCounter
+from msg_bridge.errors import ConfigError, InvalidMessage
+from msg_bridge.node_main import run_node
+from msg_bridge.params import declare_config
+from msg_bridge.recorder_node import message_class
+from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
+
+__all__ = ['SpecBridgeConfig', 'SpecBridgeNode', 'main']
+
+
+@dataclass
+class SpecBridgeConfig:
+    spec: str = option('', 'dataset spec YAML: observation fields, the command field and its bins')
+    trigger: str = option('', 'topic whose every message becomes a step; empty: the first observation topic')
+    discovery_period: float = option(0.1, 'seconds between looks for the spec\'s topics', low=0.01, high=60.0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if not self.spec:
+            raise ConfigError('parameter spec is empty: name the dataset spec YAML of the robot')
+
+
+class SpecBridgeNode(Node):
+    def __init__(self) -> None:
+        super().__init__('spec_bridge')
+        self.config = declare_config(self, SpecBridgeConfig)
+        self.spec = load_spec(self.config.spec)
+        if self.spec.bins is None:
+            raise ConfigError(f'{self.config.spec}: action has no bins; the learner needs discrete actions')
+        if not all(isinstance(step, str) for step in self.spec.action.steps):
+            raise ConfigError(f'{self.config.spec}: action.field {self.spec.action} indexes an array; '
+                              'spec_bridge sets plain command fields such as /cmd_vel.angular.z')
+        observed = [self.spec.paths[name].topic for name in self.spec.observed_names()]
+        self.trigger = self.config.trigger or observed[0]
+        self.needed = set(observed) | {self.trigger}
+        self.latest: dict[str, object] = {}
+        self.subscribed: set[str] = set()
+        self.command_class = None
+        self.command_publisher = None
+        self.step = 0
+        self.last_action = np.nan  # the action that led to the current step; none before the first
+        self.answered = 0  # one past the newest step whose answer drove the robot
+        self.drops = DropCounter()
+        self.commands = 0
+        self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos())
+        self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
+        self.create_subscription(Float64MultiArray, ACTION_TOPIC, self.on_action, stream_qos())
+        self.discovery = self.create_timer(self.config.discovery_period, self.discover)
+        self.info = None
+        self.get_logger().info(f'bridging {sorted(self.needed)} and {self.spec.action} to {STEP_TOPIC}')
+
+    def discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self.needed and topic not in self.subscribed:
+                self.subscribe(topic, types[0])
+            elif topic == self.spec.action.topic and self.command_publisher is None:
+                self.command_class = message_class(types[0])
+                self.command_publisher = self.create_publisher(self.command_class, topic, stream_qos())
+        if self.command_publisher is not None and self.subscribed == self.needed:
+            self.discovery.cancel()
+            self.get_logger().info(f'connected: a step per message of {self.trigger}')
+
+    def subscribe(self, topic: str, type_name: str) -> None:
+        cls = message_class(type_name)
+        if cls is None:
+            raise ConfigError(f'topic {topic}: type {type_name} is not installed')
+        self.create_subscription(cls, topic, partial(self.on_message, topic), stream_qos())
+        self.subscribed.add(topic)
+
+    def on_message(self, topic: str, msg) -> None:
+        self.latest[topic] = msg
+        if topic != self.trigger or self.command_publisher is None or len(self.latest) < len(self.needed):
+            return
+        observation = live_observation(self.spec, self.latest)
+        if self.info is None:
+            self.info = EnvInfo(env=f'spec:{self.config.spec}', num_envs=1, observation_size=observation.shape[1],
+                                num_actions=self.spec.num_actions, options={'spec': self.config.spec})
+            self.info_publisher.publish(encode_env_info(self.info))
+        if np.isnan(self.last_action):
+            self.step = 0  # no answer yet: offer the first step again, with what the robot sees now
+        self.step_publisher.publish(encode_step(StepBatch(
+            env_index=np.zeros(1, np.int64), episode=np.zeros(1, np.int64), step=np.array([self.step]),
+            reward=np.zeros(1), terminated=np.zeros(1, bool), truncated=np.zeros(1, bool),
+            action=np.array([[self.last_action]]), observation=observation,
+        )))
+        self.step += 1
+
+    def on_action(self, msg: Float64MultiArray) -> None:
+        try:
+            actions = decode_action(msg, num_envs=1, num_actions=self.spec.num_actions)
+        except InvalidMessage as error:
+            if self.drops.drop(ACTION_TOPIC, error.kind):
+                self.get_logger().warning(f'dropped an action message: {error} (counting from now on)')
+            return
+        newest = int(np.argmax(actions.step))
+        if actions.step[newest] < self.answered:
+            self.drops.drop(ACTION_TOPIC, 'stale', len(actions))
+            return
+        self.answered = int(actions.step[newest]) + 1
+        self.last_action = float(actions.action[newest, 0])
+        self.command_publisher.publish(
+            fill_command(self.spec, self.command_class(), self.spec.bins[int(self.last_action)]))
+        self.commands += 1
+
+    def close(self) -> None:
+        self.get_logger().info(f'stopping: {self.step} steps, {self.commands} commands; '
+                               f'dropped: {self.drops.summary()}')
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(SpecBridgeNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
