@@ -119,7 +119,7 @@ class EnvSimNode(Node):
             self.get_logger().warning('ignored action rows answering a step that is not current (stale); '
                                       'counting from now on')
         if duplicate and self.drops.drop(ACTION_TOPIC, 'duplicate', duplicate):
-            self.get_logger().warning('ignored a second answer to the same step (is a second learner running?); '
+            self.get_logger().warning('ignored a second answer to the same step (a repeat, or a second learner); '
                                       'counting from now on')
 
     def publish_ground_truth(self, batch) -> None:

@@ -2,10 +2,10 @@
 
 An ``EnvSession`` owns a BatchEnv and the (episode, step) of each of its N
 envs. It hands out the current ``StepBatch``, takes action rows, and steps all
-N envs once every env has a valid action for its current step. Actions for
-another (episode, step) are stale and a second action for the same step is a
-duplicate (a second learner answering): both are counted and dropped, never
-applied.
+N envs once every env has a valid action for its current step. A second
+answer to a step, before or after the env moved on, is a duplicate (a second
+learner answering); an answer to any other (episode, step) is stale. Both
+are counted and dropped, never applied.
 
 Several env nodes can share one step topic (scale-out): each hosts the env
 indices ``first_env_index .. first_env_index + N - 1`` and ignores action rows
@@ -48,6 +48,7 @@ class EnvSession:
         count = env.num_envs
         self.episode = np.full(count, first_episode - 1, dtype=np.int64)
         self.step = np.zeros(count, dtype=np.int64)
+        self.answered = np.full((count, 2), -1, dtype=np.int64)  # (episode, step) each env last moved on from
         self.pending = np.full((count, env.action_size), np.nan)
         self.has_action = np.zeros(count, dtype=bool)
         self.current: StepBatch | None = None
@@ -79,6 +80,7 @@ class EnvSession:
                                   actions.action[ours])
             env = env[ours]
         current = (actions.episode == self.episode[env]) & (actions.step == self.step[env])
+        late = (actions.episode == self.answered[env, 0]) & (actions.step == self.answered[env, 1])
         duplicate = current & self.has_action[env]
         fresh = current & ~duplicate
         rows = np.flatnonzero(fresh)
@@ -87,8 +89,8 @@ class EnvSession:
             # Within one message, a second row for the same env is a duplicate too.
             _, first = np.unique(env[rows], return_index=True)
             keep = rows[first]
-        self.stats.stale_actions += int((~current).sum())
-        self.stats.duplicate_actions += int(duplicate.sum()) + len(rows) - len(keep)
+        self.stats.stale_actions += int((~current & ~late).sum())
+        self.stats.duplicate_actions += int(duplicate.sum() + late.sum()) + len(rows) - len(keep)
         self.pending[env[keep]] = actions.action[keep]
         self.has_action[env[keep]] = True
         if not self.has_action.all():
@@ -97,6 +99,7 @@ class EnvSession:
 
     def _advance(self) -> StepBatch:
         taken = self.pending.copy()
+        self.answered = np.column_stack([self.episode, self.step])
         result = self.env.step(taken)
         started = result.started
         self.episode += started

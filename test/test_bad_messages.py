@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import array
+import re
 
 import numpy as np
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
@@ -82,3 +83,16 @@ def test_nodes_warn_once_per_kind_count_the_rest_and_keep_training(launch, probe
     for kind in ('layout.dim', 'reward not finite', 'obs not finite', 'env_index invalid'):
         assert f'{REPEATS} {kind} on /rl/step' in learner_log, kind
     assert 'Traceback' not in env_log + learner_log
+
+
+def test_a_second_learner_answering_the_same_steps_is_warned_once_and_ignored(launch, tmp_path):
+    env = launch('env_sim', {'env': 'hallway', 'num_envs': 4})
+    first = launch('learner', {'policy_path': str(tmp_path / 'first'), 'max_steps': 20_000})
+    second = launch('learner', {'policy_path': str(tmp_path / 'second'), 'max_steps': 20_000, 'seed': 9})
+    first.wait_for(r'training done after \d+ steps', timeout=60)
+    for node in (first, second, env):
+        node.interrupt()
+    log = env.output()
+    assert log.count('a second answer to the same step (a repeat, or a second learner)') == 1
+    duplicates = int(re.search(r'(\d+) duplicate on /rl/action', log).group(1))
+    assert duplicates > 1000  # every step answered twice: one answer applied, the other counted
