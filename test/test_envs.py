@@ -134,3 +134,5 @@ def test_session_drops_stale_and_duplicate_actions_and_steps_in_lockstep():
     assert session.stats.duplicate_actions == 1 and session.stats.stale_actions == 1
     assert first.step.tolist() == [0, 0] and np.isnan(first.action).all()
     assert batch.action[:, 0].tolist() == [RIGHT, RIGHT]
+    assert session.offer(answer([0, 1], 0, 0)) is None  # step 0 answered again after the move: duplicate
+    assert session.stats.duplicate_actions == 3 and session.stats.stale_actions == 1
