@@ -114,6 +114,9 @@ class LearnerNode(Node):
             return
         self.env_limit = info.env_limit
         self.agent = self.build_agent(info, self.algorithm_config)
+        if self.replay is not None and not hasattr(self.agent, 'gradient_step'):
+            raise ConfigError(f'parameter replay = true: algorithm {self.config.algorithm!r} does not learn from '
+                              'replayed mini-batches (q_learning and q_approx do)')
         if self.config.mode == 'eval':
             restore(self.agent, self.config.policy_path, self.config.algorithm)
             self.get_logger().info(f'loaded {self.config.policy_path}')
@@ -164,21 +167,9 @@ class LearnerNode(Node):
         return True
 
     def on_replay_batch(self, transitions: Transitions) -> None:
-        """Learn from a replayed mini-batch without counting it as env steps.
-
-        An agent with its own store (q_approx) takes one ``gradient_step`` on it,
-        so the batch is not stored twice; a tabular one runs its TD ``update``.
-        """
-        if not self.training:
-            return
-        gradient_step = getattr(self.agent, 'gradient_step', None)
-        if gradient_step is not None:
-            gradient_step(transitions)
-            return
-        steps = getattr(self.agent, 'steps', None)
-        self.agent.update(transitions)
-        if steps is not None:
-            self.agent.steps = steps  # exploration decays with env steps, not with replayed ones
+        """Learn from a replayed mini-batch: one ``gradient_step``, which counts no env step."""
+        if self.training:
+            self.agent.gradient_step(transitions)
 
     def on_ground_truth(self, msg: Float64MultiArray) -> None:
         if self.info is None:

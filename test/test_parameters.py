@@ -70,3 +70,11 @@ def test_each_shipped_params_file_starts_its_node(name, ros_env, tmp_path):
         assert node.process.returncode == 0, node.output()
     finally:
         node.stop()
+
+
+def test_replay_with_an_algorithm_that_cannot_use_it_is_refused(launch):
+    launch('env_sim', {'env': 'hallway'})
+    node = launch('learner', {'algorithm': 'model_based', 'replay': True})
+    node.process.wait(timeout=30)
+    assert node.process.returncode == 2
+    assert "replay = true: algorithm 'model_based' does not learn from replayed mini-batches" in node.output()

@@ -83,8 +83,12 @@ class QLearning:
         return epsilon_greedy(q_values, self.epsilon if explore else 0.0, self.rng)
 
     def update(self, batch: Transitions) -> dict[str, float]:
-        """One batched TD update; ``steps`` (which drives epsilon) counts the moves seen."""
+        """Learn from new env moves: ``steps`` (which drives epsilon) counts them, then one TD update."""
         self.steps += len(batch)
+        return self.gradient_step(batch)
+
+    def gradient_step(self, batch: Transitions) -> dict[str, float]:
+        """One batched TD update, counting no env step: how replayed mini-batches are learned."""
         if not len(batch):
             return {}
         states = self.states(batch.observation)
