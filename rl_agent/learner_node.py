@@ -17,7 +17,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
@@ -156,7 +155,7 @@ class LearnerNode(Node):
         self.action_publisher.publish(answer)
         if self.replay is not None and self.training:
             self.replay.request(self.config.replay_updates)
-        self.account(transitions, new, batch)
+        self.account(transitions)
 
     def answer_again(self, batch) -> bool:
         """A step env_sim sent again gets the answer already given, so no random draw depends on timing."""
@@ -182,11 +181,11 @@ class LearnerNode(Node):
         self.regret_sum += float(truth.regret.sum())
         self.regret_pulls += len(truth)
 
-    def account(self, transitions, new: np.ndarray, batch) -> None:
+    def account(self, transitions: Transitions) -> None:
+        """Count the moves, log every ``log_every`` episodes, checkpoint, and stop at ``max_steps``."""
         finished = self.stats.add(transitions)
-        if finished and self.stats.episodes // self.config.log_every != (
-            self.stats.episodes - finished
-        ) // self.config.log_every:
+        every_log = self.config.log_every
+        if finished and self.stats.episodes // every_log != (self.stats.episodes - finished) // every_log:
             self.log_progress()
         steps = self.stats.steps
         if self.config.mode != 'train':
