@@ -9,19 +9,25 @@ and summed up when the node stops. No ROS import here.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 
 __all__ = ['DropCounter']
 
 
 class DropCounter:
-    def __init__(self) -> None:
+    """:param warn: where the one warning per topic and kind goes (a node's ``get_logger().warning``)."""
+
+    def __init__(self, warn: Callable[[str], object]) -> None:
+        self.warn = warn
         self.counts: Counter[tuple[str, str]] = Counter()
 
-    def drop(self, topic: str, kind: str, count: int = 1) -> bool:
-        """Count dropped messages; True for the first of this topic and kind (worth a warning)."""
-        first = (topic, kind) not in self.counts
+    def drop(self, topic: str, kind: str, text: str, count: int = 1) -> None:
+        """Count ``count`` dropped messages or rows; warn with ``text`` for the first of this topic and kind."""
+        if count <= 0:
+            return
+        if (topic, kind) not in self.counts:
+            self.warn(f'{text} (counting from now on)')
         self.counts[topic, kind] += count
-        return first and count > 0
 
     def total(self) -> int:
         return sum(self.counts.values())

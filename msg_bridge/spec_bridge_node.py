@@ -76,7 +76,7 @@ class SpecBridgeNode(Node):
         self.step = 0
         self.last_action = np.nan  # the action that led to the current step; none before the first
         self.answered = 0  # one past the newest step whose answer drove the robot
-        self.drops = DropCounter()
+        self.drops = DropCounter(self.get_logger().warning)
         self.commands = 0
         self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos())
         self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
@@ -125,12 +125,12 @@ class SpecBridgeNode(Node):
         try:
             actions = decode_action(msg, num_envs=1, num_actions=self.spec.num_actions)
         except InvalidMessage as error:
-            if self.drops.drop(ACTION_TOPIC, error.kind):
-                self.get_logger().warning(f'dropped an action message: {error} (counting from now on)')
+            self.drops.drop(ACTION_TOPIC, error.kind, f'dropped an action message: {error}')
             return
         newest = int(np.argmax(actions.step))
         if actions.step[newest] < self.answered:
-            self.drops.drop(ACTION_TOPIC, 'stale', len(actions))
+            self.drops.drop(ACTION_TOPIC, 'stale', 'ignored an answer older than one already applied (stale)',
+                            len(actions))
             return
         self.answered = int(actions.step[newest]) + 1
         self.last_action = float(actions.action[newest, 0])

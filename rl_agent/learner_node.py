@@ -73,7 +73,7 @@ class LearnerNode(Node):
         self.stats = EpisodeStats()
         self.done = False
         self.finished = False  # read by run_node: set once done with exit_when_done
-        self.drops = DropCounter()
+        self.drops = DropCounter(self.get_logger().warning)
         self.saved_at = 0
         self.started = time.monotonic()
         self.first_step: float | None = None
@@ -94,15 +94,11 @@ class LearnerNode(Node):
     def training(self) -> bool:
         return self.config.mode == 'train' and not self.done
 
-    def warn_once(self, topic: str, kind: str, text: str, count: int = 1) -> None:
-        if self.drops.drop(topic, kind, count):
-            self.get_logger().warning(f'{text} (counting from now on)')
-
     def on_env_info(self, msg: String) -> None:
         try:
             info = decode_env_info(msg)
         except InvalidMessage as error:
-            self.warn_once(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
+            self.drops.drop(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
             return
         if self.info is not None:
             if not info.same_problem(self.info):
@@ -140,7 +136,7 @@ class LearnerNode(Node):
         try:
             batch = decode_step(msg, num_envs=self.env_limit, num_actions=self.info.num_actions)
         except InvalidMessage as error:
-            self.warn_once(STEP_TOPIC, error.kind, f'dropped a step message: {error}')
+            self.drops.drop(STEP_TOPIC, error.kind, f'dropped a step message: {error}')
             return
         if self.first_step is None:
             self.first_step = time.monotonic()
@@ -176,7 +172,7 @@ class LearnerNode(Node):
         try:
             truth = decode_ground_truth(msg, num_envs=self.env_limit)
         except InvalidMessage as error:
-            self.warn_once(GROUND_TRUTH_TOPIC, error.kind, f'dropped a ground truth message: {error}')
+            self.drops.drop(GROUND_TRUTH_TOPIC, error.kind, f'dropped a ground truth message: {error}')
             return
         self.regret_sum += float(truth.regret.sum())
         self.regret_pulls += len(truth)

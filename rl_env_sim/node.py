@@ -78,7 +78,7 @@ class EnvSimNode(Node):
             num_actions=env.num_actions, num_states=env.num_states,
             max_episode_steps=env.max_episode_steps, seed=config.seed, options=config.options(),
         )
-        self.drops = DropCounter()
+        self.drops = DropCounter(self.get_logger().warning)
         self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos(config.qos_depth))
         self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
         self.ground_truth_publisher = None
@@ -103,8 +103,7 @@ class EnvSimNode(Node):
         try:
             actions = decode_action(msg, num_actions=self.info.num_actions)
         except InvalidMessage as error:
-            if self.drops.drop(ACTION_TOPIC, error.kind):
-                self.get_logger().warning(f'dropped an action message: {error} (counting from now on)')
+            self.drops.drop(ACTION_TOPIC, error.kind, f'dropped an action message: {error}')
             return
         stats = self.session.stats
         before = (stats.stale_actions, stats.duplicate_actions)
@@ -115,12 +114,10 @@ class EnvSimNode(Node):
             self.publish(batch)
 
     def count_ignored_rows(self, stale: int, duplicate: int) -> None:
-        if stale and self.drops.drop(ACTION_TOPIC, 'stale', stale):
-            self.get_logger().warning('ignored action rows answering a step that is not current (stale); '
-                                      'counting from now on')
-        if duplicate and self.drops.drop(ACTION_TOPIC, 'duplicate', duplicate):
-            self.get_logger().warning('ignored a second answer to the same step (a repeat, or a second learner); '
-                                      'counting from now on')
+        self.drops.drop(ACTION_TOPIC, 'stale', 'ignored action rows answering a step that is not current (stale)',
+                        stale)
+        self.drops.drop(ACTION_TOPIC, 'duplicate',
+                        'ignored a second answer to the same step (a repeat, or a second learner)', duplicate)
 
     def publish_ground_truth(self, batch) -> None:
         """The expected regret of the pulls that led to ``batch``, sent just before it."""
