@@ -87,11 +87,6 @@ class StepBatch:
     def __len__(self) -> int:
         return len(self.env_index)
 
-    @property
-    def done(self) -> np.ndarray:
-        """Rows whose episode ended here, by either flag."""
-        return self.terminated | self.truncated
-
 
 @dataclass(frozen=True)
 class ActionBatch:
