@@ -204,8 +204,11 @@ class LearnerNode(Node):
         self.stats.episodes = int(metadata.get('episodes', 0))
         self.get_logger().info(f'resumed from {self.config.policy_path} at {self.stats.steps} steps')
 
+    def seconds_since_first_step(self) -> float:
+        return time.monotonic() - (self.first_step or self.started)
+
     def log_progress(self) -> None:
-        elapsed = max(time.monotonic() - self.started, 1e-9)
+        elapsed = max(self.seconds_since_first_step(), 1e-9)
         metrics = self.agent.metadata() if self.agent else {}
         self.get_logger().info(
             f'episodes={self.stats.episodes} steps={self.stats.steps} '
@@ -225,7 +228,7 @@ class LearnerNode(Node):
         metadata = {
             **self.agent.metadata(), 'env': self.info.__dict__, 'episodes': self.stats.episodes,
             'env_steps': self.stats.steps, 'wall_seconds': time.monotonic() - self.started,
-            'train_seconds': time.monotonic() - (self.first_step or self.started),
+            'train_seconds': self.seconds_since_first_step(),
             'recent_mean_return': self.stats.recent_mean(),
         }
         path = save_arrays(self.config.policy_path, self.agent.state(), metadata)
