@@ -532,11 +532,11 @@ def _assemble(bag: Reader, topic: str, parts, times, labels: set[str], messages:
 
 
 def _validate(rows: np.ndarray, action_size: int, what: str) -> None:
-    from msg_bridge.codec import step_from_array
+    from msg_bridge.contract import step_faults
     from msg_bridge.errors import InvalidMessage
 
     try:
-        step_from_array(rows, action_size, what=what)
+        step_faults(rows, action_size, what=what).raise_first()
     except InvalidMessage as error:
         raise BagError(str(error)) from None
 

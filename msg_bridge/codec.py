@@ -1,112 +1,63 @@
-"""The one codec between numpy arrays and the ros2_rl messages.
+"""The one codec between the contract's rows and the ros2_rl ROS messages.
 
-Both messages are ``std_msgs/msg/Float64MultiArray`` (standard types only, so
-``ros2 topic echo``, rosbag2 and Foxglove show them) holding a row per env and a
-self-describing layout: ``dim[0]`` is labelled ``env`` and counts the rows,
-``dim[1]`` names the columns, e.g.
-``env_index,episode,step,reward,terminated,truncated,action[1],obs[4]``.
+Rows travel as ``std_msgs/msg/Float64MultiArray`` (standard types only, so
+``ros2 topic echo``, rosbag2 and Foxglove show them) with a self-describing
+layout: ``dim[0]`` is labelled ``env`` and counts the rows, ``dim[1]`` names
+the columns, e.g. ``env_index,episode,step,reward,terminated,truncated,action[1],obs[4]``.
 Float64 holds every id exactly (below 2**53), so decode(encode(x)) == x.
 
-This module is the only place that knows those layouts: nodes, the recorder,
-the player and the offline trainer all go through it.
+The layouts and the checks live in ``msg_bridge.contract``; this module only
+moves rows in and out of messages. ``accept_steps`` and ``accept_actions``
+keep the good rows of a message and report the others, for nodes that drop
+and count; ``decode_step`` and ``decode_action`` raise on the first bad row.
 """
 
 from __future__ import annotations
 
 import array
-import json
-import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
+from msg_bridge.contract import (
+    ACTION_COLUMNS,
+    BATCH_REQUEST_COLUMNS,
+    GROUND_TRUTH_COLUMNS,
+    MAX_EXACT_ID,
+    REPLAY_BATCH_COLUMNS,
+    REQUEST_ROW_LABEL,
+    ROW_LABEL,
+    STEP_COLUMNS,
+    TRANSITION_ROW_LABEL,
+    ActionBatch,
+    EnvInfo,
+    EnvRanges,
+    GroundTruthBatch,
+    RowFaults,
+    StepBatch,
+    action_columns_label,
+    action_faults,
+    check_layout,
+    parse_columns_label,
+    replay_batch_columns_label,
+    split_step_rows,
+    step_columns_label,
+    step_faults,
+    transition_faults,
+)
 from msg_bridge.errors import InvalidMessage
 from msg_bridge.transitions import Transitions
 
 __all__ = [
-    'STEP_COLUMNS',
-    'ACTION_COLUMNS',
-    'StepBatch',
-    'ActionBatch',
-    'step_columns_label',
-    'action_columns_label',
-    'encode_step',
-    'decode_step',
-    'step_array',
-    'step_from_array',
-    'encode_action',
-    'decode_action',
-    'EnvInfo',
-    'encode_env_info',
-    'decode_env_info',
-    'BATCH_REQUEST_COLUMNS',
-    'REPLAY_BATCH_COLUMNS',
-    'BatchRequest',
-    'ReplayBatch',
-    'encode_batch_request',
-    'decode_batch_request',
-    'replay_batch_columns_label',
-    'encode_replay_batch',
-    'decode_replay_batch',
-    'GROUND_TRUTH_COLUMNS',
-    'GroundTruthBatch',
-    'encode_ground_truth',
-    'decode_ground_truth',
+    'StepBatch', 'ActionBatch', 'EnvInfo', 'GroundTruthBatch', 'BatchRequest', 'ReplayBatch',
+    'STEP_COLUMNS', 'ACTION_COLUMNS', 'step_columns_label', 'action_columns_label',
+    'encode_step', 'accept_steps', 'decode_step', 'step_array',
+    'encode_action', 'accept_actions', 'decode_action',
+    'encode_env_info', 'decode_env_info',
+    'encode_batch_request', 'decode_batch_request', 'encode_replay_batch', 'decode_replay_batch',
+    'encode_ground_truth', 'decode_ground_truth',
 ]
-
-STEP_COLUMNS = ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated')
-"""Scalar columns of a step row, before ``action[K]`` and ``obs[D]``."""
-ACTION_COLUMNS = ('env_index', 'episode', 'step')
-"""Scalar columns of an action row, before ``action[K]``."""
-ROW_LABEL = 'env'
-MAX_EXACT_ID = 2**53
-_VECTOR = re.compile(r'^(\w+)\[(\d+)\]$')
-
-
-@dataclass(frozen=True)
-class StepBatch:
-    """One step of N envs, as the env publishes it (DESIGN rule 3).
-
-    Row i is env ``env_index[i]`` at ``step[i]`` of ``episode[i]``: the
-    observation it reached, the reward and flags of the transition into it, and
-    the action that produced it (NaN on step 0, where no action led there).
-    """
-
-    env_index: np.ndarray
-    episode: np.ndarray
-    step: np.ndarray
-    reward: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    action: np.ndarray
-    observation: np.ndarray
-    rows: np.ndarray | None = field(default=None, compare=False, repr=False)
-    """The (N, 6 + K + D) rows these columns are views of, when decoded."""
-
-    def __len__(self) -> int:
-        return len(self.env_index)
-
-
-@dataclass(frozen=True)
-class ActionBatch:
-    """Actions for N envs, each naming the (episode, step) it answers."""
-
-    env_index: np.ndarray
-    episode: np.ndarray
-    step: np.ndarray
-    action: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.env_index)
-
-
-def step_columns_label(action_size: int, observation_size: int) -> str:
-    return ','.join(STEP_COLUMNS + (f'action[{action_size}]', f'obs[{observation_size}]'))
-
-
-def action_columns_label(action_size: int) -> str:
-    return ','.join(ACTION_COLUMNS + (f'action[{action_size}]',))
 
 
 def _message(rows: np.ndarray, columns_label: str, row_label: str = ROW_LABEL) -> Float64MultiArray:
@@ -122,24 +73,6 @@ def _message(rows: np.ndarray, columns_label: str, row_label: str = ROW_LABEL) -
     return msg
 
 
-def _parse_columns(label: str, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str) -> list[int]:
-    """Check a column label and return the sizes of its vector columns."""
-    parts = label.split(',')
-    expected = len(scalars) + len(vectors)
-    if len(parts) != expected or tuple(parts[: len(scalars)]) != scalars:
-        raise InvalidMessage(
-            f'{what}: layout.dim[1].label is {label!r}, expected '
-            f'{",".join(scalars + tuple(v + "[n]" for v in vectors))!r}'
-        )
-    sizes = []
-    for part, name in zip(parts[len(scalars):], vectors):
-        match = _VECTOR.match(part)
-        if match is None or match.group(1) != name:
-            raise InvalidMessage(f'{what}: layout.dim[1].label column {part!r}, expected {name}[n]')
-        sizes.append(int(match.group(2)))
-    return sizes
-
-
 def _rows(msg: Float64MultiArray, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str,
           row_label: str = ROW_LABEL):
     dims = msg.layout.dim
@@ -147,7 +80,7 @@ def _rows(msg: Float64MultiArray, scalars: tuple[str, ...], vectors: tuple[str, 
         raise InvalidMessage(f'{what}: layout.dim has {len(dims)} dimensions, expected 2 (env, columns)')
     if dims[0].label != row_label:
         raise InvalidMessage(f'{what}: layout.dim[0].label is {dims[0].label!r}, expected {row_label!r}')
-    sizes = _parse_columns(dims[1].label, scalars, vectors, what)
+    sizes = parse_columns_label(dims[1].label, scalars, vectors, what)
     count, width = dims[0].size, dims[1].size
     if width != len(scalars) + sum(sizes):
         raise InvalidMessage(
@@ -198,28 +131,9 @@ def _check_finite(values: np.ndarray, name: str, what: str) -> None:
                              kind=f'{name} not finite')
 
 
-def _check_actions(action: np.ndarray, num_actions: int | None, name: str, what: str) -> None:
-    """Discrete actions are integers in [0, num_actions); NaN is checked by the caller."""
-    if num_actions is None:
-        return
-    bad = (action < 0) | (action >= num_actions) | (action != np.floor(action))
-    if bad.any():
-        row = int(np.argwhere(bad)[0][0])
-        raise InvalidMessage(
-            f'{what}: {name} in row {row} is {float(action[bad][0])!r}, expected an integer in [0, {num_actions})',
-            kind=f'{name} out of range',
-        )
-
-
 def step_array(batch: StepBatch) -> np.ndarray:
     """The (N, 6 + K + D) float64 rows of a step batch, as they travel."""
-    count = len(batch.env_index)
-    action = np.asarray(batch.action, dtype=np.float64).reshape(count, -1)
-    observation = np.asarray(batch.observation, dtype=np.float64).reshape(count, -1)
-    scalars = np.column_stack(
-        [batch.env_index, batch.episode, batch.step, batch.reward, batch.terminated, batch.truncated]
-    ).astype(np.float64)
-    return np.hstack([scalars.reshape(count, len(STEP_COLUMNS)), action, observation])
+    return batch.to_rows()
 
 
 def encode_step(batch: StepBatch) -> Float64MultiArray:
@@ -229,84 +143,36 @@ def encode_step(batch: StepBatch) -> Float64MultiArray:
     obs_size = (
         np.asarray(batch.observation).reshape(count, -1).shape[1] if count else np.shape(batch.observation)[-1]
     )
-    rows = step_array(batch) if count else np.empty((0, len(STEP_COLUMNS) + action_size + obs_size))
+    rows = batch.to_rows() if count else np.empty((0, len(STEP_COLUMNS) + action_size + obs_size))
     return _message(rows, step_columns_label(action_size, obs_size))
 
 
-def _valid_actions(action: np.ndarray, num_actions: int | None) -> bool:
-    if num_actions is None:
-        return bool(np.isfinite(action).all())
-    return bool(((action >= 0) & (action < num_actions) & (action == np.floor(action))).all())
+def accept_steps(msg: Float64MultiArray, info: EnvInfo | None = None, envs: EnvRanges | None = None,
+                 ) -> tuple[StepBatch, RowFaults]:
+    """Parse a step message and keep its good rows.
 
-
-def _valid_step_rows(rows: np.ndarray, action_size: int, num_envs: int | None, num_actions: int | None) -> bool:
-    """One vectorized pass that accepts well-formed rows; the slow checks only explain a rejection."""
-    ids = rows[:, :3]
-    flags = rows[:, 4:6]
-    start = len(STEP_COLUMNS)
-    first = rows[:, 2] == 0
-    action = rows[:, start:start + action_size]
-    return bool(
-        (ids >= 0).all() and (ids < MAX_EXACT_ID).all() and (ids == np.floor(ids)).all()
-        and (num_envs is None or (rows[:, 0] < num_envs).all())
-        and ((flags == 0.0) | (flags == 1.0)).all()
-        and np.isfinite(rows[:, 3]).all() and np.isfinite(rows[:, start + action_size:]).all()
-        and (not first.any() or (np.isnan(action[first]).all() and not rows[first, 3:6].any()))
-        and (first.all() or _valid_actions(action[~first], num_actions))
-    )
-
-
-def _explain_step_rows(
-    rows: np.ndarray, action_size: int, num_envs: int | None, num_actions: int | None, what: str
-) -> None:
-    """Raise InvalidMessage naming the first field of the rows that breaks the layout."""
-    _ids(rows, 0, 'env_index', what, num_envs)
-    _ids(rows, 1, 'episode', what)
-    step = _ids(rows, 2, 'step', what)
-    _check_finite(rows[:, 3], 'reward', what)
-    _flags(rows, 4, 'terminated', what)
-    _flags(rows, 5, 'truncated', what)
-    start = len(STEP_COLUMNS)
-    action = rows[:, start:start + action_size]
-    first = step == 0
-    if (~np.isnan(action[first])).any():
-        raise InvalidMessage(f'{what}: action on step 0 must be NaN (no action led to a reset)')
-    if rows[first, 3:6].any():
-        raise InvalidMessage(f'{what}: step 0 must have reward 0 and neither terminated nor truncated')
-    _check_finite(action[~first], 'action', what)
-    _check_actions(action[~first], num_actions, 'action', what)
-    _check_finite(rows[:, start + action_size:], 'obs', what)
-
-
-def step_from_array(
-    rows: np.ndarray, action_size: int, *, num_envs: int | None = None, num_actions: int | None = None,
-    what: str = 'step message',
-) -> StepBatch:
-    """Validate rows laid out as ``step_array`` gives them and split them into a batch."""
-    if not _valid_step_rows(rows, action_size, num_envs, num_actions):
-        _explain_step_rows(rows, action_size, num_envs, num_actions, what)
-        raise InvalidMessage(f'{what}: rows do not follow the step layout')
-    start = len(STEP_COLUMNS)
-    ids = rows[:, :3].astype(np.int64)
-    flags = rows[:, 4:6] == 1.0
-    return StepBatch(
-        ids[:, 0], ids[:, 1], ids[:, 2], rows[:, 3], flags[:, 0], flags[:, 1],
-        rows[:, start:start + action_size], rows[:, start + action_size:], rows,
-    )
-
-
-def decode_step(
-    msg: Float64MultiArray, *, num_envs: int | None = None, num_actions: int | None = None
-) -> StepBatch:
-    """Parse and validate a step message.
-
-    :param num_envs: when given, env_index must be below it.
-    :param num_actions: when given, actions must be integers below it.
-    :raises InvalidMessage: naming the field and value that break the layout.
+    :param info: the env description the rows must fit (sizes, ranges, spaces).
+    :param envs: the env index ranges to accept, when several env nodes share the topic.
+    :return: the batch of good rows, and what was wrong with the others.
+    :raises InvalidMessage: when the layout itself is broken or differs from ``info``.
     """
     what = 'step message'
-    rows, (action_size, _) = _rows(msg, STEP_COLUMNS, ('action', 'obs'), what)
-    return step_from_array(rows, action_size, num_envs=num_envs, num_actions=num_actions, what=what)
+    rows, (action_size, obs_size) = _rows(msg, STEP_COLUMNS, ('action', 'obs'), what)
+    check_layout(action_size, obs_size, info, what)
+    faults = step_faults(rows, action_size, info, envs, what)
+    if faults:
+        rows = rows[faults.ok]
+    return split_step_rows(rows, action_size), faults
+
+
+def decode_step(msg: Float64MultiArray, info: EnvInfo | None = None, envs: EnvRanges | None = None) -> StepBatch:
+    """Parse a step message whose every row must be good.
+
+    :raises InvalidMessage: naming the field and value that break the layout.
+    """
+    batch, faults = accept_steps(msg, info, envs)
+    faults.raise_first()
+    return batch
 
 
 def encode_action(batch: ActionBatch) -> Float64MultiArray:
@@ -317,86 +183,41 @@ def encode_action(batch: ActionBatch) -> Float64MultiArray:
     return _message(np.hstack([ids, action]), action_columns_label(action.shape[1]))
 
 
-def decode_action(
-    msg: Float64MultiArray, *, num_envs: int | None = None, num_actions: int | None = None
-) -> ActionBatch:
-    """Parse and validate an action message.
+def accept_actions(msg: Float64MultiArray, info: EnvInfo | None = None) -> tuple[ActionBatch, RowFaults]:
+    """Parse an action message and keep its good rows.
+
+    :raises InvalidMessage: when the layout is broken or its action width differs from ``info``.
+    """
+    what = 'action message'
+    rows, (action_size,) = _rows(msg, ACTION_COLUMNS, ('action',), what)
+    check_layout(action_size, None, info, what)
+    faults = action_faults(rows, info, what)
+    if faults:
+        rows = rows[faults.ok]
+    ids = rows[:, :len(ACTION_COLUMNS)].astype(np.int64)
+    return ActionBatch(ids[:, 0], ids[:, 1], ids[:, 2], rows[:, len(ACTION_COLUMNS):]), faults
+
+
+def decode_action(msg: Float64MultiArray, info: EnvInfo | None = None) -> ActionBatch:
+    """Parse an action message whose every row must be good.
 
     :raises InvalidMessage: naming the field and value that break the layout.
     """
-    what = 'action message'
-    rows, _ = _rows(msg, ACTION_COLUMNS, ('action',), what)
-    ids = rows[:, :3]
-    action = rows[:, len(ACTION_COLUMNS):]
-    valid = bool(
-        (ids >= 0).all() and (ids < MAX_EXACT_ID).all() and (ids == np.floor(ids)).all()
-        and (num_envs is None or (rows[:, 0] < num_envs).all()) and _valid_actions(action, num_actions)
-    )
-    if not valid:
-        _ids(rows, 0, 'env_index', what, num_envs)
-        _ids(rows, 1, 'episode', what)
-        _ids(rows, 2, 'step', what)
-        _check_finite(action, 'action', what)
-        _check_actions(action, num_actions, 'action', what)
-        raise InvalidMessage(f'{what}: rows do not follow the action layout')
-    ids = ids.astype(np.int64)
-    return ActionBatch(ids[:, 0], ids[:, 1], ids[:, 2], action)
-
-
-@dataclass(frozen=True)
-class EnvInfo:
-    """What a learner (or a bag reader) needs to know about the env behind a step topic.
-
-    Published once, latched (transient local), as JSON in a ``std_msgs/String`` on
-    ``/rl/env_info``; a bag that records it names its env.
-    """
-
-    env: str
-    num_envs: int
-    observation_size: int
-    action_size: int = 1
-    first_env_index: int = 0
-    num_actions: int | None = None
-    num_states: int | None = None
-    max_episode_steps: int | None = None
-    seed: int | None = None
-    options: dict = field(default_factory=dict)
-
-    @property
-    def env_limit(self) -> int:
-        """One past the last env index this env node hosts."""
-        return self.first_env_index + self.num_envs
-
-    def same_problem(self, other: EnvInfo) -> bool:
-        """Whether two env nodes serve the same MDP, so one learner can learn from both."""
-        keys = ('env', 'observation_size', 'action_size', 'num_actions', 'num_states', 'options')
-        return all(getattr(self, key) == getattr(other, key) for key in keys)
+    batch, faults = accept_actions(msg, info)
+    faults.raise_first()
+    return batch
 
 
 def encode_env_info(info: EnvInfo) -> String:
-    return String(data=json.dumps(asdict(info), sort_keys=True))
+    return String(data=info.to_json())
 
 
 def decode_env_info(msg: String) -> EnvInfo:
-    """Parse the env description.
+    """Parse and check the env description.
 
     :raises InvalidMessage: when it is not the JSON object EnvInfo describes.
     """
-    try:
-        fields = json.loads(msg.data)
-        return EnvInfo(**fields)
-    except (json.JSONDecodeError, TypeError) as error:
-        raise InvalidMessage(f'env_info message: {error}: {msg.data[:200]!r}', kind='env_info not an EnvInfo') from None
-
-
-BATCH_REQUEST_COLUMNS = ('client', 'request', 'batch_size')
-"""Columns of the one row of a replay batch request."""
-REPLAY_BATCH_COLUMNS = (
-    'client', 'request', 'slot', 'weight', 'env_index', 'episode', 'reward', 'terminated', 'truncated'
-)
-"""Scalar columns of a replay batch row, before ``action[K]``, ``obs[D]`` and ``next_obs[D]``."""
-REQUEST_ROW_LABEL = 'request'
-TRANSITION_ROW_LABEL = 'transition'
+    return EnvInfo.from_json(msg.data, 'env_info message')
 
 
 @dataclass(frozen=True)
@@ -449,12 +270,6 @@ def decode_batch_request(msg: Float64MultiArray, *, max_batch_size: int | None =
     return BatchRequest(int(client), int(request), int(batch_size))
 
 
-def replay_batch_columns_label(action_size: int, observation_size: int) -> str:
-    return ','.join(REPLAY_BATCH_COLUMNS + (
-        f'action[{action_size}]', f'obs[{observation_size}]', f'next_obs[{observation_size}]'
-    ))
-
-
 def encode_replay_batch(batch: ReplayBatch) -> Float64MultiArray:
     """Build the reply message: a row per sampled transition."""
     moves = batch.transitions
@@ -468,8 +283,8 @@ def encode_replay_batch(batch: ReplayBatch) -> Float64MultiArray:
     return _message(rows, replay_batch_columns_label(action_size, observation_size), TRANSITION_ROW_LABEL)
 
 
-def decode_replay_batch(msg: Float64MultiArray) -> ReplayBatch:
-    """Parse and validate a replay batch reply.
+def decode_replay_batch(msg: Float64MultiArray, info: EnvInfo | None = None) -> ReplayBatch:
+    """Parse and validate a replay batch reply; with ``info``, every transition must fit the env.
 
     :raises InvalidMessage: naming the field and value that break the layout.
     """
@@ -479,6 +294,7 @@ def decode_replay_batch(msg: Float64MultiArray) -> ReplayBatch:
     )
     if obs_size != next_size:
         raise InvalidMessage(f'{what}: obs[{obs_size}] and next_obs[{next_size}] differ in size')
+    check_layout(action_size, obs_size, info, what)
     if not len(rows):
         raise InvalidMessage(f'{what}: has no rows, expected at least one (an empty store does not answer)')
     client, request = _ids(rows, 0, 'client', what), _ids(rows, 1, 'request', what)
@@ -500,29 +316,8 @@ def decode_replay_batch(msg: Float64MultiArray) -> ReplayBatch:
         env_index=_ids(rows, 4, 'env_index', what),
         episode=_ids(rows, 5, 'episode', what),
     )
+    transition_faults(transitions, info, what).raise_first()
     return ReplayBatch(int(client[0]), int(request[0]), transitions, slot, weight)
-
-
-GROUND_TRUTH_COLUMNS = ('env_index', 'episode', 'step', 'regret')
-"""Columns of a ground-truth row: what the env knows about the move into step row (env_index, episode, step)."""
-
-
-@dataclass(frozen=True)
-class GroundTruthBatch:
-    """What only the env knows about the last moves: the expected regret of each pull.
-
-    Row i belongs to the step row ``(env_index[i], episode[i], step[i])``, the
-    one that carries the action and reward of that pull. Envs that know no
-    such truth (every env but the bandits) publish none.
-    """
-
-    env_index: np.ndarray
-    episode: np.ndarray
-    step: np.ndarray
-    regret: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.env_index)
 
 
 def encode_ground_truth(batch: GroundTruthBatch) -> Float64MultiArray:

@@ -11,6 +11,8 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable
 
+from msg_bridge.contract import RowFaults
+
 __all__ = ['DropCounter']
 
 
@@ -28,6 +30,11 @@ class DropCounter:
         if (topic, kind) not in self.counts:
             self.warn(f'{text} (counting from now on)')
         self.counts[topic, kind] += count
+
+    def faults(self, topic: str, faults: RowFaults, text: str) -> None:
+        """Count the rows a contract validator rejected, by kind, with its explanation in the first warning."""
+        for kind, count in faults.counts.items():
+            self.drop(topic, kind, f'{text}: {faults.first[kind]}', count)
 
     def total(self) -> int:
         return sum(self.counts.values())

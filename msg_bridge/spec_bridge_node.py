@@ -31,7 +31,7 @@ import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
-from msg_bridge.codec import EnvInfo, StepBatch, decode_action, encode_env_info, encode_step
+from msg_bridge.codec import EnvInfo, StepBatch, accept_actions, encode_env_info, encode_step
 from msg_bridge.config import option, validate
 from msg_bridge.dataset_spec import fill_command, live_observation, load_spec
 from msg_bridge.drops import DropCounter
@@ -122,10 +122,16 @@ class SpecBridgeNode(Node):
         self.step += 1
 
     def on_action(self, msg: Float64MultiArray) -> None:
+        if self.info is None:
+            return  # no step offered yet, so nothing to answer
         try:
-            actions = decode_action(msg, num_envs=1, num_actions=self.spec.num_actions)
+            actions, faults = accept_actions(msg, self.info)
         except InvalidMessage as error:
             self.drops.drop(ACTION_TOPIC, error.kind, f'dropped an action message: {error}')
+            return
+        self.drops.faults(ACTION_TOPIC, faults, 'dropped action rows')
+        actions = actions.select(actions.env_index == 0)
+        if not len(actions):
             return
         newest = int(np.argmax(actions.step))
         if actions.step[newest] < self.answered:

@@ -134,7 +134,7 @@ class LearnerNode(Node):
             # goes on (from real steps only) if that node dies later.
             return
         try:
-            batch = decode_step(msg, num_envs=self.env_limit, num_actions=self.info.num_actions)
+            batch = decode_step(msg, self.info)
         except InvalidMessage as error:
             self.drops.drop(STEP_TOPIC, error.kind, f'dropped a step message: {error}')
             return

@@ -23,7 +23,14 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from msg_bridge.codec import EnvInfo, GroundTruthBatch, decode_action, encode_env_info, encode_ground_truth, encode_step
+from msg_bridge.codec import (
+    EnvInfo,
+    GroundTruthBatch,
+    accept_actions,
+    encode_env_info,
+    encode_ground_truth,
+    encode_step,
+)
 from msg_bridge.config import option, validate
 from msg_bridge.drops import DropCounter
 from msg_bridge.errors import ConfigError, InvalidMessage
@@ -101,10 +108,11 @@ class EnvSimNode(Node):
 
     def on_action(self, msg: Float64MultiArray) -> None:
         try:
-            actions = decode_action(msg, num_actions=self.info.num_actions)
+            actions, faults = accept_actions(msg, self.info)
         except InvalidMessage as error:
             self.drops.drop(ACTION_TOPIC, error.kind, f'dropped an action message: {error}')
             return
+        self.drops.faults(ACTION_TOPIC, faults, 'dropped action rows')
         stats = self.session.stats
         before = (stats.stale_actions, stats.duplicate_actions)
         batch = self.session.offer(actions)

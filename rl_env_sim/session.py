@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from msg_bridge.codec import ActionBatch, StepBatch
+from msg_bridge.contract import ActionBatch, StepBatch
 from rl_env_sim.envs import BatchEnv
 
 __all__ = ['EnvSession', 'SessionStats']
@@ -76,8 +76,7 @@ class EnvSession:
         ours = (env >= 0) & (env < self.env.num_envs)
         if not ours.all():
             self.stats.foreign_actions += int(len(ours) - np.count_nonzero(ours))
-            actions = ActionBatch(actions.env_index[ours], actions.episode[ours], actions.step[ours],
-                                  actions.action[ours])
+            actions = actions.select(ours)
             env = env[ours]
         current = (actions.episode == self.episode[env]) & (actions.step == self.step[env])
         late = (actions.episode == self.answered[env, 0]) & (actions.step == self.answered[env, 1])
