@@ -20,7 +20,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from msg_bridge.codec import ActionBatch, EnvInfo, step_array
+from msg_bridge.codec import step_array
+from msg_bridge.contract import ActionBatch, EnvInfo
 from msg_bridge.transitions import TransitionBuilder
 from rl_agent.algorithms import Agent, algorithm_entry
 from rl_agent.algorithms.planning import evaluate_policy, start_value, value_iteration
@@ -89,7 +90,8 @@ def run_loop(agent: Agent, env: BatchEnv, *, steps: int | None = None, episodes:
         stats.add(transitions)
         if until is not None and until(stats):
             break
-        actions = np.asarray(agent.act(batch.observation, explore=learn)).reshape(len(batch), -1)
+        actions = agent.act(batch.observation, explore=learn, env_index=batch.env_index)
+        actions = np.asarray(actions).reshape(len(batch), -1)
         batch = session.offer(ActionBatch(batch.env_index, batch.episode, batch.step, actions))
     return stats
 

@@ -103,13 +103,16 @@ def restore(agent, path: str | os.PathLike, algorithm: str) -> dict:
     saved = metadata.get('algorithm')
     if saved != algorithm:
         raise PolicyFileError(f'{path}: holds a {saved!r} policy, the learner runs {algorithm!r}')
-    for name, expected in agent.state().items():
+    expected_arrays = agent.state()
+    envs = len(arrays['env_index']) if 'env_index' in expected_arrays and 'env_index' in arrays else 0
+    for name, expected in expected_arrays.items():
         if name not in arrays:
             raise PolicyFileError(f'{path}: array {name!r} is missing')
-        if arrays[name].shape != np.shape(expected):
-            raise PolicyFileError(
-                f'{path}: array {name!r} has shape {list(arrays[name].shape)}, '
-                f'this env needs {list(np.shape(expected))}'
-            )
+        shape = list(np.shape(expected))
+        if name in agent.per_env_arrays or name == 'env_index':
+            shape[0] = envs
+        if list(arrays[name].shape) != shape:
+            raise PolicyFileError(f'{path}: array {name!r} has shape {list(arrays[name].shape)}, '
+                                  f'this env needs {shape}')
     agent.load_state(arrays)
     return metadata

@@ -98,7 +98,7 @@ def test_ground_truth_round_trips_and_rejects_a_bad_regret():
 
 def test_linucb_sherman_morrison_matches_a_direct_ridge_solve():
     rng = np.random.default_rng(0)
-    agent = LinUcb(2, 3, 4, LinUcbConfig(ridge=0.5))
+    agent = LinUcb(3, 4, LinUcbConfig(ridge=0.5))
     count = 40
     observation = rng.standard_normal((count, 4))
     env, arm = rng.integers(2, size=count), rng.integers(3, size=count)
@@ -123,7 +123,7 @@ def test_bandit_agent_state_round_trips_through_a_policy_file(tmp_path):
     save_arrays(tmp_path / 'ucb', agent.state(), agent.metadata())
     fresh = entry.build(info_of(env), entry.config())
     restore(fresh, tmp_path / 'ucb', 'ucb1')
-    np.testing.assert_array_equal(fresh.means(), agent.means())
+    np.testing.assert_array_equal(fresh.means(fresh.rows(None, 4)), agent.means(agent.rows(None, 4)))
     assert fresh.counts.sum() == 4 * 50
 
 

@@ -100,7 +100,7 @@ class Constant:
     def __init__(self, action: int) -> None:
         self.action = action
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         return np.full(len(observation), self.action)
 
 

@@ -60,7 +60,7 @@ def test_policy_search_hallway_improves_from_uniform_to_going_right(name):
 def test_finite_difference_runs_antithetic_pairs_on_the_envs_of_a_batch():
     config = PolicySearchConfig(estimator='finite_difference', perturbation=2.0)
     agent = PolicySearch(Features(11, 1), 2, 4, config)
-    theta = agent._row_theta(4)
+    theta = agent._row_theta(np.arange(4))
     np.testing.assert_allclose(theta[0] + theta[1], 0.0)  # env 0 at +epsilon d_0, env 1 at -epsilon d_0
     np.testing.assert_allclose(np.abs(theta[0]).sum(), 2.0)  # one coordinate, moved by epsilon
     assert not np.allclose(theta[0], theta[2])  # the second pair perturbs another coordinate

@@ -1,9 +1,11 @@
 """Pure numpy learners and planners (no ROS here), and the registry the learner node picks from.
 
-Every algorithm offers the same small face: ``act(observation, explore)``
-gives one action per row, ``update(transitions)`` learns and returns flat
-metrics, ``state()`` / ``load_state(arrays)`` give and take the arrays that a
-policy file stores. ``ALGORITHMS`` maps the ``algorithm`` parameter to the
+Every algorithm offers the same small face: ``act(observation, explore,
+env_index)`` gives one action per row (row i is env ``env_index[i]``: an
+algorithm that keeps state per env keys it by env index, never by row
+order), ``update(transitions)`` learns and returns flat metrics,
+``state()`` / ``load_state(arrays)`` give and take the arrays that a policy
+file stores. ``ALGORITHMS`` maps the ``algorithm`` parameter to the
 config class and a builder taking the env description.
 """
 
@@ -15,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from msg_bridge.codec import EnvInfo
+from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms import bandits
@@ -29,7 +31,12 @@ __all__ = ['Agent', 'AlgorithmEntry', 'ALGORITHMS', 'algorithm_entry']
 
 
 class Agent(Protocol):
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray: ...
+    per_env_arrays: tuple[str, ...]
+    """State arrays with one row per env seen, in the order of the env indices in ``state()['env_index']``."""
+
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
+        """One action per observation row; row i is env ``env_index[i]`` (None: envs 0 .. N-1 in row order)."""
+        ...
 
     def update(self, batch: Transitions) -> dict[str, float]: ...
 

@@ -2,10 +2,11 @@
 
 Every env of a batch is its own bandit problem (``rl_env_sim.envs.bandits``
 draws the arm means per env), so every statistic here has a row per env:
-counts and sums are (N, K), LinUCB's ridge regressions (N, K, F, F). Row i
-of the observation given to ``act`` is env i, as the learner node passes a
-whole step batch in env order; ``update`` finds each move's row by its
-``env_index``. One numpy call then serves N envs, which is what makes the
+counts and sums are (N, K), LinUCB's ridge regressions (N, K, F, F). The row
+of an env is its slot in an ``EnvSlots``, found by env index in both ``act``
+(the learner passes the step batch's ``env_index``) and ``update`` (each
+move's ``env_index``), so several env nodes, any first env index and any
+row order serve the same statistics. One numpy call then serves N envs, which is what makes the
 2000-run testbed a few seconds in-process and the closed loop one message per
 batch step. Epsilon-greedy, UCB1 and Thompson sampling ignore the
 observation (they are context-free); LinUCB reads it as the context.
@@ -26,10 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from msg_bridge.codec import EnvInfo
 from msg_bridge.config import option, validate
+from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
+from rl_agent.algorithms.env_slots import EnvSlots, grow_rows
 from rl_agent.algorithms.q_learning import epsilon_greedy
 
 __all__ = [
@@ -99,40 +101,51 @@ class _ArmStatistics:
     """Pull counts and reward sums per env and arm: all that a context-free strategy needs."""
 
     algorithm = ''
+    per_env_arrays: tuple[str, ...] = ('counts', 'sums')
 
-    def __init__(self, num_envs: int, num_arms: int, config, seed: int) -> None:
+    def __init__(self, num_arms: int, config, seed: int) -> None:
         self.config = config
-        self.counts = np.zeros((num_envs, num_arms))
-        self.sums = np.zeros((num_envs, num_arms))
+        self.slots = EnvSlots()
+        self.counts = np.zeros((0, num_arms))
+        self.sums = np.zeros((0, num_arms))
         self.rng = _generator(seed)
         self.steps = 0
 
-    def means(self, unpulled: float = 0.0) -> np.ndarray:
-        """Sample mean reward of each arm; ``unpulled`` for arms never pulled."""
-        pulled = self.counts > 0
-        return np.where(pulled, self.sums / np.maximum(self.counts, 1.0), unpulled)
+    def rows(self, env_index: np.ndarray | None, count: int) -> np.ndarray:
+        """The statistics rows of these envs, adding zero rows for envs met for the first time."""
+        slots = self.slots.lookup(env_index, count)
+        self.counts = grow_rows(self.counts, len(self.slots))
+        self.sums = grow_rows(self.sums, len(self.slots))
+        return slots
 
-    def _scores(self) -> np.ndarray:
-        """Exploring scores (N, K); the arm with the highest is pulled."""
+    def means(self, rows: np.ndarray, unpulled: float = 0.0) -> np.ndarray:
+        """Sample mean reward of each arm in these rows; ``unpulled`` for arms never pulled."""
+        counts = self.counts[rows]
+        return np.where(counts > 0, self.sums[rows] / np.maximum(counts, 1.0), unpulled)
+
+    def _scores(self, rows: np.ndarray) -> np.ndarray:
+        """Exploring scores (N, K) of these rows; the arm with the highest is pulled."""
         raise NotImplementedError
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         """One arm per env; greedy on the sample means when not exploring."""
-        return _greedy(self._scores() if explore else self.means(), self.rng)
+        rows = self.rows(env_index, len(observation))
+        return _greedy(self._scores(rows) if explore else self.means(rows), self.rng)
 
     def update(self, batch: Transitions) -> dict[str, float]:
         self.steps += len(batch)
         if not len(batch):
             return {}
-        index = (batch.env_index, batch.action[:, 0].astype(np.int64))
+        index = (self.rows(batch.env_index, len(batch)), batch.action[:, 0].astype(np.int64))
         np.add.at(self.counts, index, 1.0)
         np.add.at(self.sums, index, batch.reward)
         return {'charts/mean_reward': float(batch.reward.mean())}
 
     def state(self) -> dict[str, np.ndarray]:
-        return {'counts': self.counts, 'sums': self.sums}
+        return {'env_index': self.slots.env_index, 'counts': self.counts, 'sums': self.sums}
 
     def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        self.slots = EnvSlots(arrays['env_index'])
         self.counts = arrays['counts'].astype(np.float64)
         self.sums = arrays['sums'].astype(np.float64)
 
@@ -145,9 +158,10 @@ class EpsilonGreedy(_ArmStatistics):
 
     algorithm = 'epsilon_greedy'
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         epsilon = self.config.epsilon if explore else 0.0
-        return epsilon_greedy(self.means(self.config.initial_value), epsilon, self.rng)
+        rows = self.rows(env_index, len(observation))
+        return epsilon_greedy(self.means(rows, self.config.initial_value), epsilon, self.rng)
 
 
 class Ucb1(_ArmStatistics):
@@ -155,10 +169,11 @@ class Ucb1(_ArmStatistics):
 
     algorithm = 'ucb1'
 
-    def _scores(self) -> np.ndarray:
-        total = self.counts.sum(axis=1, keepdims=True)
-        bonus = self.config.exploration * np.sqrt(2.0 * np.log(np.maximum(total, 1.0)) / np.maximum(self.counts, 1.0))
-        return np.where(self.counts > 0, self.means() + bonus, np.inf)
+    def _scores(self, rows: np.ndarray) -> np.ndarray:
+        counts = self.counts[rows]
+        total = counts.sum(axis=1, keepdims=True)
+        bonus = self.config.exploration * np.sqrt(2.0 * np.log(np.maximum(total, 1.0)) / np.maximum(counts, 1.0))
+        return np.where(counts > 0, self.means(rows) + bonus, np.inf)
 
 
 class ThompsonSampling(_ArmStatistics):
@@ -172,16 +187,17 @@ class ThompsonSampling(_ArmStatistics):
 
     algorithm = 'thompson'
 
-    def __init__(self, num_envs: int, num_arms: int, config: ThompsonConfig, posterior: str) -> None:
-        super().__init__(num_envs, num_arms, config, config.seed)
+    def __init__(self, num_arms: int, config: ThompsonConfig, posterior: str) -> None:
+        super().__init__(num_arms, config, config.seed)
         self.posterior = posterior
 
-    def _scores(self) -> np.ndarray:
+    def _scores(self, rows: np.ndarray) -> np.ndarray:
+        counts, sums = self.counts[rows], self.sums[rows]
         if self.posterior == 'beta':
-            return self.rng.beta(1.0 + self.sums, 1.0 + self.counts - self.sums)
+            return self.rng.beta(1.0 + sums, 1.0 + counts - sums)
         config = self.config
-        precision = 1.0 / config.prior_std**2 + self.counts / config.noise_std**2
-        mean = (config.prior_mean / config.prior_std**2 + self.sums / config.noise_std**2) / precision
+        precision = 1.0 / config.prior_std**2 + counts / config.noise_std**2
+        mean = (config.prior_mean / config.prior_std**2 + sums / config.noise_std**2) / precision
         return mean + self.rng.standard_normal(mean.shape) / np.sqrt(precision)
 
     def metadata(self) -> dict:
@@ -202,28 +218,40 @@ class LinUcb:
     """
 
     algorithm = 'linucb'
+    per_env_arrays: tuple[str, ...] = ('a_inverse', 'b', 'counts')
 
-    def __init__(self, num_envs: int, num_arms: int, observation_size: int, config: LinUcbConfig) -> None:
+    def __init__(self, num_arms: int, observation_size: int, config: LinUcbConfig) -> None:
         self.config = config
         features = observation_size + 1
-        self.a_inverse = np.broadcast_to(np.eye(features) / config.ridge,
-                                         (num_envs, num_arms, features, features)).copy()
-        self.b = np.zeros((num_envs, num_arms, features))
-        self.theta = np.zeros((num_envs, num_arms, features))
-        self.counts = np.zeros((num_envs, num_arms))
+        self.slots = EnvSlots()
+        self.prior_inverse = np.broadcast_to(np.eye(features) / config.ridge, (num_arms, features, features))
+        self.a_inverse = np.zeros((0, num_arms, features, features))
+        self.b = np.zeros((0, num_arms, features))
+        self.theta = np.zeros((0, num_arms, features))
+        self.counts = np.zeros((0, num_arms))
         self.rng = _generator(config.seed)
         self.steps = 0
+
+    def rows(self, env_index: np.ndarray | None, count: int) -> np.ndarray:
+        """The regression rows of these envs, adding prior-only rows for envs met for the first time."""
+        slots = self.slots.lookup(env_index, count)
+        size = len(self.slots)
+        self.a_inverse = grow_rows(self.a_inverse, size, self.prior_inverse)
+        self.b, self.theta, self.counts = (grow_rows(self.b, size), grow_rows(self.theta, size),
+                                           grow_rows(self.counts, size))
+        return slots
 
     @staticmethod
     def features(observation: np.ndarray) -> np.ndarray:
         return np.hstack([observation, np.ones((len(observation), 1))])
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         """One arm per env: the highest upper confidence bound, or the highest estimate when not exploring."""
+        rows = self.rows(env_index, len(observation))
         x = self.features(observation)
-        scores = np.einsum('nkf,nf->nk', self.theta, x)
+        scores = np.einsum('nkf,nf->nk', self.theta[rows], x)
         if explore:
-            width = np.einsum('nkf,nf->nk', np.einsum('nkfg,ng->nkf', self.a_inverse, x), x)
+            width = np.einsum('nkf,nf->nk', np.einsum('nkfg,ng->nkf', self.a_inverse[rows], x), x)
             scores = scores + self.config.alpha * np.sqrt(np.maximum(width, 0.0))
         return _greedy(scores, self.rng)
 
@@ -231,7 +259,7 @@ class LinUcb:
         self.steps += len(batch)
         if not len(batch):
             return {}
-        env, arm = batch.env_index, batch.action[:, 0].astype(np.int64)
+        env, arm = self.rows(batch.env_index, len(batch)), batch.action[:, 0].astype(np.int64)
         x = self.features(batch.observation)
         remaining = np.arange(len(batch))
         while len(remaining):  # one pass per repeat of an (env, arm) pair in the batch, usually one
@@ -253,9 +281,10 @@ class LinUcb:
         self.counts[env, arm] += 1.0
 
     def state(self) -> dict[str, np.ndarray]:
-        return {'a_inverse': self.a_inverse, 'b': self.b, 'counts': self.counts}
+        return {'env_index': self.slots.env_index, 'a_inverse': self.a_inverse, 'b': self.b, 'counts': self.counts}
 
     def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        self.slots = EnvSlots(arrays['env_index'])
         self.a_inverse = arrays['a_inverse'].astype(np.float64)
         self.b = arrays['b'].astype(np.float64)
         self.counts = arrays['counts'].astype(np.float64)
@@ -265,29 +294,29 @@ class LinUcb:
         return {'algorithm': self.algorithm, 'steps': self.steps, 'config': dataclasses.asdict(self.config)}
 
 
-def _arms(info: EnvInfo, algorithm: str) -> tuple[int, int]:
+def _arms(info: EnvInfo, algorithm: str) -> int:
     if info.num_actions is None:
         raise ConfigError(f'algorithm {algorithm!r} needs discrete actions (arms), env {info.env!r} has none')
-    return info.num_envs, info.num_actions
+    return info.num_actions
 
 
 def build_epsilon_greedy(info: EnvInfo, config: EpsilonGreedyConfig) -> EpsilonGreedy:
-    return EpsilonGreedy(*_arms(info, 'epsilon_greedy'), config, config.seed)
+    return EpsilonGreedy(_arms(info, 'epsilon_greedy'), config, config.seed)
 
 
 def build_ucb1(info: EnvInfo, config: UcbConfig) -> Ucb1:
-    return Ucb1(*_arms(info, 'ucb1'), config, config.seed)
+    return Ucb1(_arms(info, 'ucb1'), config, config.seed)
 
 
 def build_thompson(info: EnvInfo, config: ThompsonConfig) -> ThompsonSampling:
     posterior = config.posterior
     if posterior == 'auto':
         posterior = 'beta' if info.env == 'bernoulli_bandit' else 'gaussian'
-    return ThompsonSampling(*_arms(info, 'thompson'), config, posterior)
+    return ThompsonSampling(_arms(info, 'thompson'), config, posterior)
 
 
 def build_linucb(info: EnvInfo, config: LinUcbConfig) -> LinUcb:
-    return LinUcb(*_arms(info, 'linucb'), info.observation_size, config)
+    return LinUcb(_arms(info, 'linucb'), info.observation_size, config)
 
 
 @dataclass(frozen=True)
@@ -311,7 +340,7 @@ def play(env, agent, steps: int, seed: int) -> BanditRun:
     episode = np.zeros(count, dtype=np.int64)
     env_index = np.arange(count)
     for step in range(steps):
-        actions = agent.act(observation)
+        actions = agent.act(observation, env_index=env_index)
         result = env.step(actions)
         pulled = ~result.started
         moves = Transitions(observation, actions.reshape(count, 1).astype(np.float64), result.reward,

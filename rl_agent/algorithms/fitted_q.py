@@ -715,6 +715,8 @@ class FittedQAgent:
     uniformly at random).
     """
 
+    per_env_arrays: tuple[str, ...] = ()
+
     def __init__(self, num_actions: int, num_states: int | None, config: FittedQConfig) -> None:
         self.num_actions, self.num_states, self.config = num_actions, num_states, config
         self.q: QFunction | None = None
@@ -728,11 +730,8 @@ class FittedQAgent:
     def epsilon(self) -> float:
         return self.config.epsilon if self.q is not None else 1.0
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
-        if self.q is None:
-            values = np.zeros((len(observation), self.num_actions))
-        else:
-            values = self.q.values(observation)
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
+        values = np.zeros((len(observation), self.num_actions)) if self.q is None else self.q.values(observation)
         if not explore:
             return greedy(values)
         return epsilon_greedy(values, self.epsilon, self.rng)

@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from msg_bridge.codec import EnvInfo
 from msg_bridge.config import option, validate
+from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.features import FEATURE_KINDS, Features, OneHot, Polynomial, Scaled, TileCoding, parse_bounds
@@ -102,6 +102,8 @@ def make_features(config: QApproxConfig, info: EnvInfo) -> Features:
 class QApprox:
     """Approximate Q-learner with replay and a target network, for discrete actions."""
 
+    per_env_arrays: tuple[str, ...] = ()
+
     def __init__(self, features: Features, num_actions: int, observation_size: int, config: QApproxConfig) -> None:
         self.config = config
         self.features = features
@@ -125,7 +127,7 @@ class QApprox:
         """(N, A) action values of the online network."""
         return self.network(self.features(observation))
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         return epsilon_greedy(self.q_values(observation), self.epsilon if explore else 0.0, self.rng)
 
     def update(self, batch: Transitions) -> dict[str, float]:

@@ -83,6 +83,8 @@ class CountModel:
 class ModelBased:
     """Counts-based model learner over a discrete state index (observation column 0)."""
 
+    per_env_arrays: tuple[str, ...] = ()
+
     def __init__(self, num_states: int, num_actions: int, config: ModelBasedConfig) -> None:
         self.config = config
         self.model = CountModel(num_states, num_actions)
@@ -120,7 +122,7 @@ class ModelBased:
             return expectimax(self.transition, self.reward, self.config.gamma, states, self.config.horizon)
         return self.q_values[states]
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         states = self.states(observation)
         unique, inverse = np.unique(states, return_inverse=True)
         q_values = self.planned_q(unique)[inverse]

@@ -19,9 +19,12 @@ the discounted return, chosen by ``estimator``:
 Episodes are rebuilt from the transitions' env index and episode id, as they
 arrive through ROS (a step sent again never reaches the agent: the learner
 node answers it with the message it already sent). Only episodes run wholly under the current theta count:
-after an update, each env's episode in progress is dropped. ``act`` reads
-row i of its observation as env i, the order in which env_sim publishes a
-batch, so env i runs the perturbation it was given.
+after an update, each env's episode in progress is dropped. Envs are told
+apart by env index, in ``act`` as in ``update``: each env index met gets a
+slot (``EnvSlots``), and slots 2k and 2k + 1 form pair k, so an env runs the
+perturbation it was given whatever the row order, the first env index or the
+number of env nodes. Pairs are fixed for one update: envs met since run the
+unperturbed theta until the next one.
 """
 
 from __future__ import annotations
@@ -31,10 +34,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from msg_bridge.codec import EnvInfo
 from msg_bridge.config import option, validate
+from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
+from rl_agent.algorithms.env_slots import EnvSlots, grow_rows
 
 __all__ = ['PolicySearchConfig', 'PolicySearch', 'Features', 'softmax', 'build_policy_search']
 
@@ -91,6 +95,8 @@ class Episode:
 class PolicySearch:
     """Softmax policy with linear features, trained by REINFORCE or finite differences."""
 
+    per_env_arrays: tuple[str, ...] = ()
+
     def __init__(self, features: Features, num_actions: int, num_envs: int, config: PolicySearchConfig) -> None:
         self.config = config
         self.features = features
@@ -101,9 +107,10 @@ class PolicySearch:
         self.rng = np.random.default_rng(config.seed)
         self.steps = 0
         self.updates = 0
-        self.current: dict[int, Episode] = {}
-        self.finished: list[tuple[int, Episode]] = []  # (env, episode) run wholly under this theta
-        self.fresh_from = np.zeros(num_envs, dtype=np.int64)
+        self.slots = EnvSlots()
+        self.current: dict[int, Episode] = {}  # by env slot
+        self.finished: list[tuple[int, Episode]] = []  # (env slot, episode) run wholly under this theta
+        self.fresh_from = np.zeros(0, dtype=np.int64)  # by env slot: the first episode run under this theta
         self.pairs = num_envs // 2
         self.directions = self._draw_directions()
 
@@ -122,10 +129,14 @@ class PolicySearch:
         directions[np.arange(self.pairs), coordinates] = 1.0
         return directions.reshape((self.pairs,) + self.theta.shape)
 
-    def _row_theta(self, rows: int) -> np.ndarray:
-        """theta for each row (env) of a batch: perturbed by its pair's direction and sign."""
-        theta = np.broadcast_to(self.theta, (rows,) + self.theta.shape).copy()
-        envs = np.arange(rows) % self.num_envs
+    def _slots(self, env_index: np.ndarray | None, rows: int) -> np.ndarray:
+        slots = self.slots.lookup(env_index, rows)
+        self.fresh_from = grow_rows(self.fresh_from, len(self.slots))
+        return slots
+
+    def _row_theta(self, envs: np.ndarray) -> np.ndarray:
+        """theta for each row of a batch, of env slots ``envs``: perturbed by its pair's direction and sign."""
+        theta = np.broadcast_to(self.theta, (len(envs),) + self.theta.shape).copy()
         paired = envs < 2 * self.pairs
         sign = np.where(envs % 2 == 0, 1.0, -1.0)[paired]
         theta[paired] += self.config.perturbation * sign[:, None, None] * self.directions[envs[paired] // 2]
@@ -138,12 +149,13 @@ class PolicySearch:
         logits = features @ theta if theta.ndim == 2 else np.einsum('nf,nfa->na', features, theta)
         return softmax(logits)
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         """Sample from the (perturbed, in finite differences) policy; greedy on theta without exploring."""
         if not explore:
             return np.argmax(self.features(observation) @ self.theta, axis=1)
         perturbed = self.config.estimator == 'finite_difference'
-        probabilities = self.probabilities(observation, self._row_theta(len(observation)) if perturbed else None)
+        theta = self._row_theta(self._slots(env_index, len(observation))) if perturbed else None
+        probabilities = self.probabilities(observation, theta)
         draw = self.rng.random(len(observation))[:, None]
         actions = np.minimum((draw >= probabilities.cumsum(axis=1)).sum(axis=1), self.num_actions - 1)
         return actions
@@ -151,8 +163,9 @@ class PolicySearch:
     def update(self, batch: Transitions) -> dict[str, float]:
         """File the moves into episodes; take a gradient step once enough whole episodes are in."""
         self.steps += len(batch)
+        slots = self._slots(batch.env_index, len(batch))
         for row in range(len(batch)):
-            self._record(batch, row)
+            self._record(batch, row, int(slots[row]))
         if not self._ready():
             return {}
         metrics = self._reinforce() if self.config.estimator == 'reinforce' else self._finite_difference()
@@ -161,11 +174,12 @@ class PolicySearch:
         # An episode still in progress began under the old theta: only the next one counts.
         for env, episode in self.current.items():
             self.fresh_from[env] = episode.episode + 1
+        self.pairs = max(self.num_envs, len(self.slots)) // 2
         self.directions = self._draw_directions()
         return metrics
 
-    def _record(self, batch: Transitions, row: int) -> None:
-        env, episode = int(batch.env_index[row]), int(batch.episode[row])
+    def _record(self, batch: Transitions, row: int, env: int) -> None:
+        episode = int(batch.episode[row])
         current = self.current.get(env)
         if current is None or current.episode != episode:
             current = self.current[env] = Episode(episode)
@@ -184,7 +198,7 @@ class PolicySearch:
         needed = self.config.episodes_per_update
         if self.config.estimator == 'reinforce':
             return len(self.finished) >= needed
-        counts = np.bincount([env for env, _ in self.finished], minlength=self.num_envs)
+        counts = np.bincount([env for env, _ in self.finished], minlength=2 * self.pairs)
         return bool(self.pairs) and bool((counts[: 2 * self.pairs] >= needed).all())
 
     def _returns_to_go(self, episode: Episode) -> np.ndarray:
@@ -216,12 +230,13 @@ class PolicySearch:
                 'losses/baseline_loss': float(np.mean(advantage**2))}
 
     def _finite_difference(self) -> dict[str, float]:
-        totals = np.zeros(self.num_envs)
-        counts = np.zeros(self.num_envs)
+        paired = 2 * self.pairs
+        totals, counts = np.zeros(paired), np.zeros(paired)
         for env, episode in self.finished:
-            totals[env] += self._returns_to_go(episode)[0]
-            counts[env] += 1
-        mean = totals[: 2 * self.pairs] / counts[: 2 * self.pairs]
+            if env < paired:
+                totals[env] += self._returns_to_go(episode)[0]
+                counts[env] += 1
+        mean = totals / counts
         slopes = (mean[0::2] - mean[1::2]) / (2 * self.config.perturbation)
         gradient = np.tensordot(slopes, self.directions, axes=1)
         if self.config.directions == 'random':

@@ -64,6 +64,8 @@ def linear_epsilon(config, steps: int) -> float:
 class QLearning:
     """Q-table learner over a discrete state index (observation column 0)."""
 
+    per_env_arrays: tuple[str, ...] = ()
+
     def __init__(self, num_states: int, num_actions: int, config: QLearningConfig) -> None:
         self.config = config
         self.q_values = np.zeros((num_states, num_actions))
@@ -78,7 +80,7 @@ class QLearning:
     def states(observation: np.ndarray) -> np.ndarray:
         return observation[:, 0].astype(np.int64)
 
-    def act(self, observation: np.ndarray, explore: bool = True) -> np.ndarray:
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         q_values = self.q_values[self.states(observation)]
         return epsilon_greedy(q_values, self.epsilon if explore else 0.0, self.rng)
 
