@@ -7,7 +7,7 @@ k and k + 1 make one transition. Pairing is done by sorting, in numpy, so the
 online learner (a batch at a time, with the last row of each env kept) and
 the offline trainer (a whole bag) rebuild exactly the same data set.
 Exact repeats of a row (a step republished for a late subscriber) are dropped.
-No ROS import here.
+The column positions come from ``msg_bridge.contract``. No ROS import here.
 """
 
 from __future__ import annotations
@@ -16,10 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from msg_bridge.contract import ACTION, ENV_INDEX, EPISODE, REWARD, STEP, TERMINATED, TRUNCATED
+from msg_bridge.env_slots import EnvSlots, grow_rows
+
 __all__ = ['Transitions', 'pair_rows', 'TransitionBuilder']
 
-KEY_COLUMNS = 3  # env_index, episode, step: the first three columns of a step row
-REWARD, TERMINATED, TRUNCATED, ACTION = 3, 4, 5, 6
+KEY_COLUMNS = STEP + 1  # env_index, episode, step: the first columns of a step row
 
 
 @dataclass(frozen=True)
@@ -55,7 +57,7 @@ class Transitions:
 def _sorted_unique(rows: np.ndarray) -> np.ndarray:
     """Rows ordered by (env, episode, step), exact key repeats dropped (first kept)."""
     keys = rows[:, :KEY_COLUMNS]
-    order = np.lexsort((np.arange(len(rows)), keys[:, 2], keys[:, 1], keys[:, 0]))
+    order = np.lexsort((np.arange(len(rows)), keys[:, STEP], keys[:, EPISODE], keys[:, ENV_INDEX]))
     rows = rows[order]
     if len(rows) > 1:
         repeat = np.all(rows[1:, :KEY_COLUMNS] == rows[:-1, :KEY_COLUMNS], axis=1)
@@ -68,7 +70,8 @@ def pair_rows(rows: np.ndarray, action_size: int) -> Transitions:
     rows = _sorted_unique(rows)
     before, after = rows[:-1], rows[1:]
     linked = (
-        (before[:, 0] == after[:, 0]) & (before[:, 1] == after[:, 1]) & (after[:, 2] == before[:, 2] + 1)
+        (before[:, ENV_INDEX] == after[:, ENV_INDEX]) & (before[:, EPISODE] == after[:, EPISODE])
+        & (after[:, STEP] == before[:, STEP] + 1)
     )
     return _linked(before[linked], after[linked], action_size)
 
@@ -83,70 +86,81 @@ def _linked(before: np.ndarray, after: np.ndarray, action_size: int) -> Transiti
         next_observation=after[:, obs_start:],
         terminated=after[:, TERMINATED] == 1.0,
         truncated=after[:, TRUNCATED] == 1.0,
-        env_index=after[:, 0].astype(np.int64),
-        episode=after[:, 1].astype(np.int64),
+        env_index=after[:, ENV_INDEX].astype(np.int64),
+        episode=after[:, EPISODE].astype(np.int64),
     )
 
 
 class TransitionBuilder:
-    """Online pairing: keeps the newest row of each env and pairs it with the next batch.
+    """Online pairing: keeps the newest row of each env and pairs it with the next one.
 
-    Rows that are not newer than what was already seen for their env (a
-    republished step, a stale reorder) are counted as ``repeated`` and give
-    no transition, so learning never sees a move twice.
+    Rows are taken in the order they arrive, which is the order the env
+    produced them. A row equal in (episode, step) to its env's newest is a
+    republished step: counted as ``repeated``, giving no transition, so
+    learning never sees a move twice. A row that moves on without following
+    its env's newest row (lost steps) is counted in ``gaps``; one that goes
+    back (an env node restarted, or the newest row was bogus) is counted in
+    ``rewound`` and becomes the env's newest. Neither is ever ignored, so no
+    single row can stop an env's later steps from being learned.
     """
 
     def __init__(self, action_size: int = 1) -> None:
         self.action_size = action_size
-        self.last: np.ndarray | None = None  # newest row per env index
+        self.slots = EnvSlots()
+        self.last = np.zeros((0, 0))  # newest row per env slot
         self.seen = np.zeros(0, dtype=bool)
         self.repeated = 0
-
-    def _grow(self, num_envs: int, width: int) -> None:
-        if self.last is not None and len(self.last) >= num_envs:
-            return
-        last = np.zeros((num_envs, width))
-        seen = np.zeros(num_envs, dtype=bool)
-        if self.last is not None:
-            last[: len(self.last)], seen[: len(self.seen)] = self.last, self.seen
-        self.last, self.seen = last, seen
+        self.gaps = 0
+        self.rewound = 0
 
     def add(self, rows: np.ndarray) -> tuple[Transitions, np.ndarray]:
-        """Pair new rows with the last seen ones.
+        """Pair new rows with the newest ones of their envs.
 
-        :return: the transitions, and a mask of the rows that were new.
+        :return: the transitions, and a mask of the rows that were new (not repeats).
         """
         if not len(rows):
             return pair_rows(rows, self.action_size), np.zeros(0, dtype=bool)
-        env = rows[:, 0].astype(np.int64)
-        self._grow(int(env.max()) + 1, rows.shape[1])
-        previous = self.last[env]
-        seen = self.seen[env]
-        newer = (rows[:, 1] > previous[:, 1]) | ((rows[:, 1] == previous[:, 1]) & (rows[:, 2] > previous[:, 2]))
-        new = newer | ~seen
-        self.repeated += int(len(new) - np.count_nonzero(new))
-        if np.bincount(env, minlength=1).max() == 1:
-            transitions = self._pair_with_last(rows, previous, seen & new)
-            self.last[env[new]] = rows[new]
-            self.seen[env] = True
-            return transitions, new
-        return self._pair_sorted(rows, env, new), new
+        slot = self.slots.lookup(rows[:, ENV_INDEX].astype(np.int64))
+        self._grow(len(self.slots), rows.shape[1])
+        rank = _occurrence(slot)
+        if not rank.any():
+            return self._add_once(rows, slot)
+        new = np.zeros(len(rows), dtype=bool)
+        parts = []
+        for occurrence in range(int(rank.max()) + 1):  # several rows of one env: one at a time, in order
+            chosen = rank == occurrence
+            transitions, new[chosen] = self._add_once(rows[chosen], slot[chosen])
+            parts.append(transitions)
+        return Transitions.concatenate(parts), new
 
-    def _pair_with_last(self, rows: np.ndarray, previous: np.ndarray, candidates: np.ndarray) -> Transitions:
-        """The usual online case, one row per env: link each row to its env's last row directly."""
-        linked = candidates & (rows[:, 1] == previous[:, 1]) & (rows[:, 2] == previous[:, 2] + 1)
-        return _linked(previous[linked], rows[linked], self.action_size)
+    def _grow(self, count: int, width: int) -> None:
+        if self.last.shape[1] != width:
+            self.last = np.zeros((len(self.last), width))
+        self.last = grow_rows(self.last, count)
+        self.seen = grow_rows(self.seen, count, False)
 
-    def _pair_sorted(self, rows: np.ndarray, env: np.ndarray, new: np.ndarray) -> Transitions:
-        """Several rows of one env in a batch (a replayed bag): sort and pair them."""
-        fresh = rows[new]
-        if not len(fresh):
-            return pair_rows(fresh, self.action_size)
-        envs = np.unique(env[new])
-        known = envs[self.seen[envs]]
-        transitions = pair_rows(np.vstack([self.last[known], fresh]), self.action_size)
-        ordered = _sorted_unique(fresh)
-        newest = np.append(ordered[1:, 0] != ordered[:-1, 0], True)
-        self.last[ordered[newest, 0].astype(np.int64)] = ordered[newest]
-        self.seen[envs] = True
-        return transitions
+    def _add_once(self, rows: np.ndarray, slot: np.ndarray) -> tuple[Transitions, np.ndarray]:
+        """Rows of distinct envs: link each to its env's newest row."""
+        previous, seen = self.last[slot], self.seen[slot]
+        same_episode = rows[:, EPISODE] == previous[:, EPISODE]
+        repeat = seen & same_episode & (rows[:, STEP] == previous[:, STEP])
+        newer = (rows[:, EPISODE] > previous[:, EPISODE]) | same_episode & (rows[:, STEP] > previous[:, STEP])
+        linked = seen & same_episode & (rows[:, STEP] == previous[:, STEP] + 1)
+        self.repeated += int(np.count_nonzero(repeat))
+        self.gaps += int(np.count_nonzero(seen & newer & ~linked & (rows[:, STEP] != 0)))
+        self.rewound += int(np.count_nonzero(seen & ~newer & ~repeat))
+        new = ~repeat
+        self.last[slot[new]] = rows[new]
+        self.seen[slot] = True
+        return _linked(previous[linked], rows[linked], self.action_size), new
+
+
+def _occurrence(slot: np.ndarray) -> np.ndarray:
+    """For each row, how many earlier rows of the batch belong to the same env (0 for the first)."""
+    order = np.argsort(slot, kind='stable')
+    ordered = slot[order]
+    starts = np.concatenate([[True], ordered[1:] != ordered[:-1]])
+    first_of_group = np.maximum.accumulate(np.where(starts, np.arange(len(slot)), 0))
+    rank = np.empty(len(slot), dtype=np.int64)
+    rank[order] = np.arange(len(slot)) - first_of_group
+    return rank

@@ -6,6 +6,7 @@ from collections import deque
 
 import numpy as np
 
+from msg_bridge.env_slots import EnvSlots, grow_rows
 from msg_bridge.transitions import Transitions
 
 __all__ = ['EpisodeStats']
@@ -15,7 +16,8 @@ class EpisodeStats:
     def __init__(self, window: int = 100) -> None:
         self.steps = 0
         self.episodes = 0
-        self.running = np.zeros(0)  # return so far of each env's current episode
+        self.slots = EnvSlots()
+        self.running = np.zeros(0)  # return so far of each env's current episode, by env slot
         self.recent: deque[float] = deque(maxlen=window)
 
     def add(self, transitions: Transitions) -> int:
@@ -23,9 +25,8 @@ class EpisodeStats:
         self.steps += len(transitions)
         if not len(transitions):
             return 0
-        env = transitions.env_index
-        if env.max() >= len(self.running):
-            self.running = np.concatenate([self.running, np.zeros(env.max() + 1 - len(self.running))])
+        env = self.slots.lookup(transitions.env_index)
+        self.running = grow_rows(self.running, len(self.slots))
         ended = transitions.terminated | transitions.truncated
         if np.bincount(env).max() == 1:
             self.running[env] += transitions.reward

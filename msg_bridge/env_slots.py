@@ -1,0 +1,65 @@
+"""Compact slots for env indices, so per-env state is keyed by env index, not by row order or value.
+
+A learner hears one or more env nodes, each hosting envs ``[first_env_index,
+first_env_index + num_envs)``; the first index may be anything up to 2**53
+and nodes may join at any time. An agent, the transition pairing or the episode
+statistics that keep state per env stores them in arrays with
+one row per slot, and ``EnvSlots`` gives each env index it meets the next
+free slot: memory grows with the envs actually seen, never with the value
+of an index, and the same env finds the same row in ``act`` and ``update``
+whatever the row order of a batch.
+No ROS import here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ['EnvSlots', 'grow_rows']
+
+
+class EnvSlots:
+    """The env indices met so far, slot i holding ``env_index[i]`` (in order of arrival)."""
+
+    def __init__(self, env_index: np.ndarray | None = None) -> None:
+        """:param env_index: the env index of each slot, distinct (as ``state()`` saved it); none by default."""
+        self.env_index = np.empty(0, dtype=np.int64)
+        self._sorted = np.empty(0, dtype=np.int64)
+        self._slot_of_sorted = np.empty(0, dtype=np.int64)
+        if env_index is not None:
+            self._assign(np.asarray(env_index).astype(np.int64))
+
+    def _assign(self, env_index: np.ndarray) -> None:
+        order = np.argsort(env_index, kind='stable')
+        self.env_index, self._sorted, self._slot_of_sorted = env_index, env_index[order], order
+
+    def __len__(self) -> int:
+        return len(self.env_index)
+
+    def lookup(self, env_index: np.ndarray | None, rows: int = 0) -> np.ndarray:
+        """The slot of every env index, giving new indices the next free slots.
+
+        :param env_index: env index of each row; None means rows are envs ``0 .. rows - 1``.
+        :param rows: number of rows when ``env_index`` is None.
+        """
+        keys = np.arange(rows, dtype=np.int64) if env_index is None else np.asarray(env_index).astype(np.int64)
+        position, found = self._find(keys)
+        if not found.all():
+            self._assign(np.concatenate([self.env_index, np.unique(keys[~found])]))
+            position, found = self._find(keys)
+        return self._slot_of_sorted[position]
+
+    def _find(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        position = np.searchsorted(self._sorted, keys)
+        found = position < len(self._sorted)
+        found[found] = self._sorted[position[found]] == keys[found]
+        return np.where(found, position, 0), found
+
+
+def grow_rows(array: np.ndarray, rows: int, fill: np.ndarray | float = 0.0) -> np.ndarray:
+    """``array`` with rows appended (each a copy of ``fill``) up to ``rows`` rows; itself when long enough."""
+    missing = rows - len(array)
+    if missing <= 0:
+        return array
+    extra = np.broadcast_to(np.asarray(fill, dtype=array.dtype), (missing,) + array.shape[1:])
+    return np.concatenate([array, extra])

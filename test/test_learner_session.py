@@ -1,0 +1,152 @@
+"""The learner's session without ROS: pairing that no single row can freeze, and checkpoints a full disk cannot kill."""
+
+from __future__ import annotations
+
+import subprocess
+import uuid
+
+import numpy as np
+import pytest
+
+from msg_bridge.contract import MAX_EXACT_ID, EnvInfo, split_step_rows
+from msg_bridge.transitions import TransitionBuilder
+from rl_agent.algorithms import algorithm_entry
+from rl_agent.learner_session import LearnerSession, SessionPlan
+from rl_agent.policy_file import policy_exists
+from rl_env_sim.envs import make_env
+from rl_env_sim.session import EnvSession
+
+HALLWAY = EnvInfo(env='hallway', num_envs=4, observation_size=1, num_actions=2, num_states=11)
+
+
+def row(env: int, episode: float, step: int, observation: float = 0.0) -> list[float]:
+    action = np.nan if step == 0 else 1.0
+    return [env, episode, step, 0.0 if step == 0 else -1.0, 0, 0, action, observation]
+
+
+def test_builder_an_episode_id_near_2_53_does_not_freeze_later_steps():
+    builder = TransitionBuilder(1)
+    builder.add(np.array([row(0, 5, 0)]))
+    assert len(builder.add(np.array([row(0, 5, 1)]))[0]) == 1
+    builder.add(np.array([row(0, MAX_EXACT_ID - 1, 0)]))  # one bogus row from far ahead
+    made = [len(builder.add(np.array([row(0, 5, step)]))[0]) for step in range(2, 12)]
+    assert made == [0] + [1] * 9  # the env's own steps are learned again from the first one after the bogus row
+    assert builder.rewound == 1 and builder.repeated == 0
+
+
+def test_builder_counts_lost_steps_as_gaps_and_repeats_as_repeats():
+    builder = TransitionBuilder(1)
+    builder.add(np.array([row(0, 1, 0), row(1, 1, 0)]))
+    builder.add(np.array([row(0, 1, 3), row(1, 1, 0)]))  # env 0 lost steps 1 and 2; env 1 sent again
+    assert (builder.gaps, builder.repeated) == (1, 1)
+    transitions, new = builder.add(np.array([row(0, 1, 4), row(1, 1, 1)]))
+    assert len(transitions) == 2 and new.all()
+
+
+def test_builder_several_rows_of_one_env_pair_in_arrival_order():
+    builder = TransitionBuilder(1)
+    rows = np.array([row(3, 2, 0, 0.0), row(7, 1, 0, 5.0), row(3, 2, 1, 1.0), row(3, 2, 2, 2.0), row(7, 1, 1, 6.0)])
+    transitions, new = builder.add(rows)
+    assert new.all()
+    pairs = sorted(zip(transitions.env_index.tolist(), transitions.observation[:, 0].tolist(),
+                       transitions.next_observation[:, 0].tolist()))
+    assert pairs == [(3, 0.0, 1.0), (3, 1.0, 2.0), (7, 5.0, 6.0)]
+
+
+def test_builder_huge_env_indices_allocate_by_envs_seen():
+    builder = TransitionBuilder(1)
+    big = float(2**52)
+    builder.add(np.array([row(big, 1, 0), row(big + 1, 1, 0)]))
+    transitions, _ = builder.add(np.array([row(big + 1, 1, 1), row(big, 1, 1)]))
+    assert len(transitions) == 2 and builder.last.shape[0] == 2
+
+
+def session(plan: SessionPlan, clock=lambda: 0.0, log=None) -> LearnerSession:
+    entry = algorithm_entry(plan.algorithm)
+    lines = log if log is not None else []
+    return LearnerSession(plan, lambda info: entry.build(info, entry.config()), lines.append, lines.append, clock)
+
+
+def closed_loop(learner: LearnerSession, info: EnvInfo, steps: int, seed: int = 0) -> None:
+    """Drive the session from a real env session, as the env_sim and learner nodes do over DDS."""
+    env = EnvSession(make_env(info.env, info.num_envs), seed, info.first_env_index)
+    batch = env.reset()
+    for _ in range(steps):
+        checked = split_step_rows(batch.to_rows(), info.action_size)
+        actions = learner.answer(checked)
+        if actions is None:
+            return
+        batch = env.offer(actions)
+
+
+def test_session_answers_a_repeated_step_with_the_same_actions():
+    learner = session(SessionPlan('q_learning'))
+    learner.add_env(HALLWAY)
+    env = EnvSession(make_env('hallway', 4), 0)
+    batch = split_step_rows(env.reset().to_rows(), 1)
+    first = learner.answer(batch)
+    assert learner.answer(batch) is first
+
+
+def test_session_widens_env_ranges_for_a_second_env_node_and_ignores_another_problem():
+    learner = session(SessionPlan('q_learning'))
+    learner.add_env(HALLWAY)
+    second = EnvInfo(**{**HALLWAY.__dict__, 'first_env_index': 1000})
+    assert 'now' in learner.add_env(second)
+    other = EnvInfo(env='gridworld', num_envs=4, observation_size=1, num_actions=4, num_states=30)
+    assert 'another problem' in learner.add_env(other)
+    assert learner.envs.contains(np.array([0, 3, 4, 1000, 1003, 1004])).tolist() == [1, 1, 0, 1, 1, 0]
+
+
+def test_session_stops_at_max_steps_and_saves(tmp_path):
+    path = tmp_path / 'policy'
+    learner = session(SessionPlan('q_learning', policy_path=str(path), max_steps=400))
+    learner.add_env(HALLWAY)
+    closed_loop(learner, HALLWAY, 1000)
+    assert learner.done and learner.finished and policy_exists(path)
+    assert 400 <= learner.stats.steps < 400 + HALLWAY.num_envs
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real 256 KiB tmpfs, so a save meets ENOSPC from the kernel."""
+    mount = tmp_path / f'disk-{uuid.uuid4().hex[:6]}'
+    mount.mkdir()
+    result = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=256k', 'tmpfs', str(mount)], capture_output=True)
+    if result.returncode != 0:
+        pytest.skip(f'cannot mount a tmpfs here: {result.stderr.decode().strip()}')
+    yield mount
+    subprocess.run(['umount', '-l', str(mount)], check=False)
+
+
+def fill(directory) -> None:
+    """Write a filler file until the disk is full."""
+    with open(directory / 'filler', 'wb', buffering=0) as stream:
+        try:
+            while True:
+                stream.write(b'\0' * 4096)
+        except OSError:
+            pass
+
+
+def test_session_checkpoint_on_a_full_disk_keeps_training_and_retries(small_disk):
+    now = [0.0]
+    lines: list[str] = []
+    path = small_disk / 'policy'
+    plan = SessionPlan('q_learning', policy_path=str(path), checkpoint_every=100, max_steps=2000, retry_seconds=5.0)
+    learner = session(plan, clock=lambda: now[0], log=lines)
+    learner.add_env(HALLWAY)
+    fill(small_disk)
+    closed_loop(learner, HALLWAY, 200)
+    assert learner.saves.owed and not policy_exists(path)
+    assert sum('No space left' in line for line in lines) == 1  # one clear line, not one per attempt
+    steps = learner.stats.steps
+    closed_loop(learner, HALLWAY, 100)
+    assert learner.stats.steps > steps  # training went on
+    (small_disk / 'filler').unlink()
+    learner.tick()
+    assert learner.saves.owed  # not before retry_seconds
+    now[0] = 5.0
+    learner.tick()
+    assert not learner.saves.owed and policy_exists(path)
+    assert any('after a failed save' in line for line in lines)
