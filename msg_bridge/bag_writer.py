@@ -3,30 +3,65 @@
 Kept apart from the reader (``msg_bridge.bag``) so writing and reading can change
 independently; ``msg_bridge.bag`` re-exports ``Writer`` for existing callers.
 No ROS import: data goes in as CDR bytes.
+
+A full or failing disk must not cost what was already written. The writer
+remembers what has surely reached the file (the offset after the last chunk it
+pushed out, and the counts up to there) and keeps a small reserve file in the
+bag directory. When a write fails (ENOSPC, EIO, EFBIG, ...) it frees the
+reserve, cuts the .mcap file back to that offset, ends it with a footer (so
+rosbags and our reader both open it), writes ``metadata.yaml`` for exactly
+those messages, and raises one BagError that says so; it takes no more.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 import yaml
-from mcap.writer import CompressionType
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer
+from mcap.writer import MCAP0_MAGIC, CompressionType
 from mcap.writer import Writer as McapWriter
 
 from msg_bridge import bag_metadata
 from msg_bridge.bag_metadata import METADATA_FILE, BagMetadata, FileInfo, TopicInfo
 from msg_bridge.bag_schema import message_definition, type_hash
 from msg_bridge.errors import BagError
+from msg_bridge.outputs import describe_write_error
 
 __all__ = ['Writer', 'COMPRESSIONS']
 
 COMPRESSIONS = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4}
 ROS_DISTRO = 'jazzy'
 LIBRARY = 'ros2_rl msg_bridge.bag'
+RESERVE_FILE = '.ros2_rl-reserve'
+RESERVE_BYTES = 256 << 10
+"""Room kept for ending a bag on a full disk: a footer and metadata.yaml (a few kB per topic or file)."""
+
+
+def _copy(metadata: BagMetadata) -> BagMetadata:
+    """A snapshot of the counts: topic and file entries copied, their QoS lists shared."""
+    return dataclasses.replace(metadata, topics=[dataclasses.replace(t) for t in metadata.topics],
+                               files=[dataclasses.replace(f) for f in metadata.files])
+
+
+def _end_of_file() -> bytes:
+    """DataEnd and a Footer without a summary: a reader then scans the records before it."""
+    builder = RecordBuilder()
+    DataEnd(data_section_crc=0).write(builder)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+    return builder.end() + MCAP0_MAGIC
 
 
 class Writer:
     """Write a rosbag2 bag directory; a context manager, closed (metadata written) on exit.
+
+    States: ``new``, ``open``, ``closed``, and ``failed`` once the disk refused a write:
+    the bag is then closed with what had reached the disk, and ``error`` says so.
 
     :param path: the bag directory; it must not exist or be empty (a bag is never overwritten).
     :param compression: chunk compression, ``zstd``, ``lz4`` or ``none``.
@@ -52,6 +87,9 @@ class Writer:
         self._stream = None
         self._file: FileInfo | None = None
         self._file_end = 0
+        self._committed = _copy(self.metadata)
+        self._committed_offset = 0
+        self.error: BagError | None = None
         self.state = 'new'
 
     def __enter__(self) -> Writer:
@@ -62,29 +100,51 @@ class Writer:
         self.close()
 
     def open(self) -> None:
+        """:raises BagError: when the directory is taken or cannot be written."""
         if self.state != 'new':
             raise BagError(f'{self.path}: writer already {self.state}')
         if self.path.exists() and (not self.path.is_dir() or any(self.path.iterdir())):
             raise BagError(f'{self.path}: exists and is not an empty directory; a bag is never overwritten')
-        self.path.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            (self.path / RESERVE_FILE).write_bytes(bytes(RESERVE_BYTES))
+        except OSError as error:
+            raise BagError(describe_write_error(error, self.path, 'bag')) from None
         self.state = 'open'
-        self._open_file()
+        with self._disk():
+            self._open_file()
 
     def _check_open(self) -> None:
         if self.state != 'open':
             raise BagError(f'{self.path}: writer is {self.state}, not open')
 
+    @contextmanager
+    def _disk(self) -> Iterator[None]:
+        """Turn a failed write into a bag closed with what reached the disk, and one BagError."""
+        try:
+            yield
+        except OSError as error:
+            self._fail(error)
+            raise self.error from None
+
     def _open_file(self) -> None:
         name = f'{self.path.name}_{len(self.metadata.files)}.mcap'
+        self._file = FileInfo(name)
         self._stream = open(self.path / name, 'wb')
         self._mcap = McapWriter(self._stream, chunk_size=self.chunk_size,
                                 compression=COMPRESSIONS[self.compression])
         self._mcap.start(profile='ros2', library=LIBRARY)
-        self._file = FileInfo(name)
         self.metadata.files.append(self._file)
         self._channels = {}
         for topic in self._topics.values():
             self._register(topic)
+        self._commit()
+
+    def _commit(self) -> None:
+        """Push what the MCAP writer has written to the file, and remember it as safe."""
+        self._stream.flush()
+        self._committed_offset = self._stream.tell()
+        self._committed = _copy(self.metadata)
 
     def _register(self, topic: TopicInfo) -> None:
         schema = self._mcap.register_schema(topic.type, 'ros2msg', self._definitions[topic.name].encode())
@@ -110,7 +170,8 @@ class Writer:
         topic = TopicInfo(name, type_name, 'cdr', list(qos_profiles or []), type_hash(type_name))
         self._topics[name] = topic
         self.metadata.topics.append(topic)
-        self._register(topic)
+        with self._disk():
+            self._register(topic)
 
     @property
     def topics(self) -> dict[str, TopicInfo]:
@@ -124,9 +185,13 @@ class Writer:
             raise BagError(f'{self.path}: topic {topic} was not added; call add_topic first')
         if self._file.message_count and self._due_split(log_time):
             self.split()
-        self._mcap.add_message(self._channels[topic], log_time, data,
-                               log_time if publish_time is None else publish_time, sequence)
-        self._count(topic, log_time)
+        with self._disk():
+            position = self._stream.tell()
+            self._mcap.add_message(self._channels[topic], log_time, data,
+                                   log_time if publish_time is None else publish_time, sequence)
+            self._count(topic, log_time)
+            if self._stream.tell() != position:  # a chunk went out, this message in it
+                self._commit()
 
     def _due_split(self, log_time: int) -> bool:
         if self.max_file_size and self._stream.tell() >= self.max_file_size:
@@ -153,25 +218,82 @@ class Writer:
     def flush(self) -> None:
         """Close the chunk in progress and push it to the file, so a crash after this loses nothing."""
         self._check_open()
-        self._mcap.flush()
+        with self._disk():
+            self._mcap.flush()
+            self._commit()
 
     def split(self) -> None:
         """Close the current .mcap file and continue in a new one."""
         self._check_open()
-        self._close_file()
-        self._open_file()
+        with self._disk():
+            self._close_file()
+            self._open_file()
 
     def _close_file(self) -> None:
+        self._mcap.flush()
+        self._commit()
         self._mcap.add_metadata('rosbag2', {
             'serialized_metadata': bag_metadata.dump(self.metadata), 'ROS_DISTRO': ROS_DISTRO,
         })
         self._mcap.finish()
         self._stream.close()
+        self._stream = None
+        self._committed = _copy(self.metadata)
 
     def close(self) -> None:
-        """Finish the last file and write ``metadata.yaml``; a second close does nothing."""
+        """Finish the last file and write ``metadata.yaml``; a second close does nothing.
+
+        :raises BagError: when the disk refused the end of the bag (closed then as on any failed write).
+        """
         if self.state != 'open':
             return
-        self._close_file()
-        (self.path / METADATA_FILE).write_text(bag_metadata.dump(self.metadata))
+        self._release_reserve()
+        with self._disk():
+            self._close_file()
+            self._write_metadata(self.metadata)
         self.state = 'closed'
+
+    def _release_reserve(self) -> None:
+        with suppress(FileNotFoundError):
+            (self.path / RESERVE_FILE).unlink()
+
+    def _write_metadata(self, metadata: BagMetadata) -> None:
+        """Write metadata.yaml whole or not at all: a half-written one would hide the files."""
+        target = self.path / METADATA_FILE
+        partial = target.with_name(f'.{METADATA_FILE}.partial')
+        try:
+            partial.write_text(bag_metadata.dump(metadata))
+            os.replace(partial, target)
+        finally:
+            with suppress(FileNotFoundError):
+                partial.unlink()
+
+    def _fail(self, error: OSError) -> None:
+        """Close the bag with what reached the disk: cut the file back, end it, write metadata.yaml."""
+        self.state = 'failed'
+        self._release_reserve()
+        text = describe_write_error(error, self.path / self._file.path, 'bag')
+        try:
+            self._end_file()
+            self._write_metadata(self._committed)
+        except OSError as second:
+            text += f'; ending the bag failed too ({describe_write_error(second, self.path, "bag")})'
+        else:
+            text += f'; {self.path} is closed with the {self._committed.message_count} messages written before'
+        self.error = BagError(text)
+
+    def _end_file(self) -> None:
+        """End the file being written at its last committed offset (or remove it if nothing was)."""
+        if self._stream is None:  # it was finished; what failed came after it
+            return
+        with suppress(OSError):
+            self._stream.close()  # flushing its buffer may fail again; the file is cut back below
+        self._stream = None
+        path = self.path / self._file.path
+        if self._file.path not in self._committed.relative_file_paths:  # not even its header got out
+            path.unlink(missing_ok=True)
+            return
+        with open(path, 'r+b') as stream:
+            stream.truncate(self._committed_offset)
+            stream.seek(self._committed_offset)
+            stream.write(_end_of_file())
