@@ -35,10 +35,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
+from msg_bridge import spec_limits as limits
 from msg_bridge.bag_mcap import gather
 from msg_bridge.errors import BagError, ConfigError
+from msg_bridge.spec_types import NUMERIC, STRINGS, FieldType, message_types
+from msg_bridge.spec_types import short_name as _short
 from msg_bridge.transitions import Transitions
 
 __all__ = [
@@ -56,17 +58,10 @@ __all__ = [
     'transitions',
 ]
 
-NUMERIC = frozenset({
-    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
-    'int32', 'uint32', 'int64', 'uint64',
-})
-STRINGS = frozenset({'string', 'wstring'})
 TOP_KEYS = frozenset({'fields', 'observation', 'action', 'reward', 'episodes', 'sampling'})
 _PATH = re.compile(r'^(/[A-Za-z0-9_/~]+?)\.(.+)$')
-_STEP = re.compile(r'([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]|\[(\d*):(\d*)\]')
+_STEP = re.compile(r'([A-Za-z_][A-Za-z0-9_]*)|\[(\d{1,10})\]|\[(\d{0,10}):(\d{0,10})\]')
 _NAME = re.compile(r'^[A-Za-z_][A-Za-z0-9_]*$')
-_DELIMITER = re.compile(r'^={3,}$', re.MULTILINE)
-_BUILTIN_TIME = 'int32 sec\nuint32 nanosec\n'
 
 
 # Field paths
@@ -87,7 +82,8 @@ class FieldPath:
 def parse_path(text: str, where: str = 'field path') -> FieldPath:
     """Parse ``/topic.a.b[2]`` or ``/topic.a[0:6]``.
 
-    :raises ConfigError: naming ``where`` and the text when it is not a field path.
+    :raises ConfigError: naming ``where`` and the text when it is not a field path or names
+        a private or dunder attribute (``__class__``, ``_pose``), which no message type declares.
     """
     match = _PATH.match(text.strip()) if isinstance(text, str) else None
     if match is None:
@@ -103,69 +99,18 @@ def parse_path(text: str, where: str = 'field path') -> FieldPath:
             raise ConfigError(f'{where}: {text!r} cannot be parsed at {rest[position:]!r}')
         name, index, start, stop = found.groups()
         if name is not None:
+            limits.check_name(name, text, where)
             steps.append(name)
         elif index is not None:
             steps.append(int(index))
         else:
             steps.append((int(start) if start else 0, int(stop) if stop else None))
+            if stop and int(stop) - steps[-1][0] > limits.MAX_WIDTH:
+                raise ConfigError(f'{where}: {text!r}: slice [{start}:{stop}] is wider than {limits.MAX_WIDTH}')
         position = found.end()
     if not isinstance(steps[0], str):
         raise ConfigError(f'{where}: {text!r} must name a field of {topic} before indexing')
     return FieldPath(text.strip(), topic, tuple(steps))
-
-
-# Message types from the bag's embedded ros2msg schemas
-
-
-@dataclass(frozen=True)
-class FieldType:
-    """One field of a message type: a primitive or ``pkg/Type``, maybe a fixed array or a sequence."""
-
-    base: str
-    array: str = ''  # '', 'fixed' or 'sequence'
-    size: int | None = None
-
-
-def _parse_definitions(schema_name: str, text: str) -> dict[str, dict[str, FieldType]]:
-    """Every type in a concatenated ros2msg schema, with its fields in order (mcap_ros2's parser)."""
-    from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
-
-    types: dict[str, dict[str, FieldType]] = {}
-    current = schema_name
-    for part in _DELIMITER.split(text):
-        lines = [line for line in part.splitlines() if line.strip()]
-        if lines and lines[0].startswith('MSG:'):
-            current, lines = lines[0].split(None, 1)[1].strip(), lines[1:]
-        package, name = current.split('/')[0], current.split('/')[-1]
-        spec = parse_message_string(package, name, '\n'.join(lines))
-        fields = {}
-        for item in spec.fields:
-            kind = item.type
-            base = kind.type if kind.is_primitive_type() else f'{kind.pkg_name}/{kind.type}'
-            array = '' if not kind.is_array else 'fixed' if kind.is_fixed_size_array() else 'sequence'
-            fields[item.name] = FieldType(base, array, kind.array_size)
-        types[f'{package}/{name}'] = fields
-    return types
-
-
-def message_types(reader) -> dict[str, tuple[str, dict[str, dict[str, FieldType]]]]:
-    """Topic -> (type name, every type its schema defines), from an open ``bag.Reader``."""
-    found: dict[str, tuple[str, dict]] = {}
-    time_type = _parse_definitions('builtin_interfaces/msg/Time', _BUILTIN_TIME)['builtin_interfaces/Time']
-    for file in reader.files:
-        for channel in file.channels.values():
-            schema = file.schemas.get(channel.schema_id)
-            if channel.topic in found or schema is None or schema.encoding != 'ros2msg':
-                continue
-            types = {'builtin_interfaces/Time': time_type, 'builtin_interfaces/Duration': time_type}
-            types.update(_parse_definitions(schema.name, schema.data.decode()))
-            found[channel.topic] = (schema.name, types)
-    return found
-
-
-def _short(type_name: str) -> str:
-    parts = type_name.split('/')
-    return f'{parts[0]}/{parts[-1]}'
 
 
 def resolve(path: FieldPath, types: dict[str, tuple[str, dict]], where: str) -> int:
@@ -193,11 +138,12 @@ def resolve(path: FieldPath, types: dict[str, tuple[str, dict]], where: str) -> 
         shown = kind.base
         position += 1
         if kind.array:
-            index = steps[position] if position < len(steps) else None
+            index = steps[position] if position < len(steps) and not isinstance(steps[position], str) else None
             width = _array_width(path, kind, index, where)
             position += index is not None
-            if position < len(steps) and width != 1:
-                raise BagError(f'{where}: {path}: a slice must be the last step of a path')
+            if position < len(steps) and not isinstance(index, int):
+                raise BagError(f'{where}: {path}: {kind.base}[] needs an index [i] before a field of its elements; '
+                               'a whole array or a slice ends a path')
         current = definitions.get(kind.base)
         if current is None and kind.base not in NUMERIC and kind.base not in STRINGS:
             raise BagError(f'{where}: {path}: the bag\'s schema does not define {kind.base}')
@@ -210,12 +156,12 @@ def resolve(path: FieldPath, types: dict[str, tuple[str, dict]], where: str) -> 
 
 def _array_width(path: FieldPath, kind: FieldType, index, where: str) -> int:
     """Numbers an array step gives: 1 for an index, the slice length, or a fixed array's size."""
-    if isinstance(index, str) or index is None:
+    if index is None:
         if kind.array == 'fixed':
             return int(kind.size)
         raise BagError(f'{where}: {path}: {kind.base}[] is a sequence of varying length; '
                        f'give an index or a slice with an end, e.g. [0:3]')
-    bound = kind.size if kind.array == 'fixed' else None
+    bound = kind.size  # a fixed array's size or a bounded sequence's bound
     if isinstance(index, int):
         if bound is not None and index >= bound:
             raise BagError(f'{where}: {path}: index {index} is outside {kind.base}[{bound}]')
@@ -303,10 +249,14 @@ class Expression:
     @classmethod
     def parse(cls, text: str, where: str) -> Expression:
         """:raises ConfigError: naming ``where`` and the first construct that is not allowed."""
+        if len(str(text)) > limits.MAX_EXPRESSION:
+            raise ConfigError(f'{where}: expression of {len(str(text))} characters, over {limits.MAX_EXPRESSION}')
         try:
             tree = ast.parse(str(text), mode='eval').body
         except SyntaxError as error:
             raise ConfigError(f'{where}: expression {text!r} is not valid ({error.msg})') from None
+        except (RecursionError, MemoryError):
+            raise ConfigError(f'{where}: expression {text[:80]!r}... is nested too deeply') from None
         names: set[str] = set()
         for node in ast.walk(tree):
             _check_node(node, text, where, names)
@@ -489,14 +439,18 @@ def _action(section: Any, fields: dict[str, FieldPath]) -> tuple[FieldPath, np.n
     bins = None
     if 'bins' in section:
         values = section['bins']
-        if not isinstance(values, list) or len(values) < 2:
-            raise ConfigError(f'action.bins: expected a list of at least two numbers, got {values!r}')
+        if not isinstance(values, list) or not 2 <= len(values) <= limits.MAX_BINS:
+            raise ConfigError(f'action.bins: expected a list of 2 to {limits.MAX_BINS} numbers, got '
+                              + (f'{len(values)} of them' if isinstance(values, list) else repr(values)))
         bins = np.array([_number(v, f'action.bins[{i}]') for i, v in enumerate(values)])
         if np.any(np.diff(bins) <= 0):
             raise ConfigError(f'action.bins: must increase strictly, got {values!r}')
     fixed = section.get('fixed', {})
     if not isinstance(fixed, dict):
         raise ConfigError(f'action.fixed: expected a mapping of command fields to numbers, got {fixed!r}')
+    for key in fixed:
+        if not all(isinstance(step, str) for step in parse_path(f'{path.topic}.{key}', f'action.fixed.{key}').steps):
+            raise ConfigError(f'action.fixed.{key}: name a plain field of the command such as linear.x')
     return path, bins, {str(k): _number(v, f'action.fixed.{k}') for k, v in fixed.items()}
 
 
@@ -531,7 +485,12 @@ def _sampling(section: Any) -> float | None:
     section = _mapping(section, 'sampling', ('period', 'per_action'))
     if ('period' in section) == bool(section.get('per_action', False)):
         raise ConfigError('sampling: give exactly one of period (seconds, zero-order hold) and per_action: true')
-    return _number(section['period'], 'sampling.period', positive=True) if 'period' in section else None
+    if 'period' not in section:
+        return None
+    period = _number(section['period'], 'sampling.period', positive=True)
+    if period < limits.MIN_PERIOD:
+        raise ConfigError(f'sampling.period: {period!r} s is shorter than the 1 ns resolution of bag log times')
+    return period
 
 
 def parse_spec(document: Any, source: str = 'spec') -> Spec:
@@ -592,15 +551,10 @@ def _check_names(spec: Spec) -> None:
 def load_spec(path: str | Path) -> Spec:
     """Read and validate a spec YAML file.
 
-    :raises ConfigError: for a missing file, bad YAML or an invalid spec, naming the file.
+    :raises ConfigError: for a missing or oversized file, bad YAML, YAML anchors or aliases,
+        or an invalid spec, naming the file.
     """
-    try:
-        document = yaml.safe_load(Path(path).read_text())
-    except OSError as error:
-        raise ConfigError(f'{path}: cannot read the spec ({error.strerror})') from None
-    except yaml.YAMLError as error:
-        raise ConfigError(f'{path}: not YAML ({error})') from None
-    return parse_spec(document, str(path))
+    return parse_spec(limits.load_yaml(path), str(path))
 
 
 # Extraction and alignment
@@ -623,9 +577,11 @@ def extract(spec: Spec, reader) -> tuple[dict[str, Series], dict[str, np.ndarray
     with ``mcap_ros2`` from the bag's schema.
 
     :raises BagError: for paths the bag's types do not have, and sequences shorter than a slice.
+    :raises ConfigError: when the paths read more than ``spec_limits.MAX_WIDTH`` numbers per sample.
     """
     types = message_types(reader)
     widths = {name: resolve(path, types, f'{spec.source}: {_where(spec, name)}') for name, path in spec.paths.items()}
+    limits.check_width(sum(widths.values()), spec.source)
     if spec.episode_topic is not None and spec.episode_topic not in types:
         listing = ', '.join(sorted(types)) or 'none'
         raise BagError(f'{spec.source}: episodes.topic: the bag has no topic {spec.episode_topic} (topics: {listing})')
@@ -867,7 +823,7 @@ def _sum_between(series: Series, start: np.ndarray, stop: np.ndarray) -> np.ndar
     return total[after] - total[np.searchsorted(series.time, start, side='right')]
 
 
-def _sample_times(spec: Spec, series: dict[str, Series]) -> np.ndarray:
+def _sample_times(spec: Spec, series: dict[str, Series], stamps: dict[str, np.ndarray]) -> np.ndarray:
     action = series['_action'].time
     if spec.period is None:
         return action
@@ -877,8 +833,9 @@ def _sample_times(spec: Spec, series: dict[str, Series]) -> np.ndarray:
     start = max(int(times[0]) for times in observed)
     start = max(start, int(action[0]))
     stop = max(int(times[-1]) for times in observed)
-    step = int(round(spec.period * 1e9))
-    regular = np.arange(start, stop + 1, step, dtype=np.int64)
+    width = sum(series[name].values.shape[1] for name in spec.paths)
+    limits.check_sample_rows(spec.period, max(0, stop - start), sum(map(len, stamps.values())), width, spec.source)
+    regular = np.arange(start, stop + 1, int(round(spec.period * 1e9)), dtype=np.int64)
     if spec.terminated is None:
         return regular
     flags = series['_terminated']
@@ -930,6 +887,7 @@ def transitions(spec: Spec | str | Path, bag) -> Transitions:
     last transition of every other episode but the bag's last is truncated.
 
     :raises BagError: spec paths the bag lacks, or no transitions at all.
+    :raises ConfigError: a period or paths that would make more samples or numbers than the bag supports.
     """
     from msg_bridge.bag import Reader
 
@@ -948,7 +906,7 @@ def transitions(spec: Spec | str | Path, bag) -> Transitions:
 
 
 def _assemble(spec: Spec, series: dict[str, Series], stamps: dict[str, np.ndarray]) -> Transitions:
-    at = _sample_times(spec, series)
+    at = _sample_times(spec, series, stamps)
     columns, usable = _named_columns(spec, series, at)
     action, has_action = _hold(series['_action'], at)
     labels, labelled = _episode_labels(spec, series, stamps, at)

@@ -1,0 +1,171 @@
+"""The message types a dataset spec's field paths are checked against, from a bag or from installed classes.
+
+A spec path is followed with ``getattr`` on live rclpy messages and used to find
+bytes in recorded ones, so it must name only fields the message type declares:
+never ``__class__``, never the ``_pose`` slot behind the ``pose`` property. Both
+sources are turned into one description (type name -> field name -> ``FieldType``)
+that ``dataset_spec.resolve`` checks every path against: the ros2msg schemas a
+bag carries (parsed by mcap_ros2's vendored rosidl parser) and, for live
+messages, the rosidl class's own ``get_fields_and_field_types()``.
+
+A type name that comes from the ROS graph or a bag is data, not a module to
+import: ``installed_message_class`` takes only ``pkg/msg/Type`` and imports only
+a package that has a ``msg`` subpackage, so a name can never run another module.
+No ROS import here.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = [
+    'NUMERIC', 'STRINGS', 'FLOATS', 'FieldType', 'Definitions', 'short_name', 'parse_definitions',
+    'message_types', 'installed_message_class', 'live_types',
+]
+
+NUMERIC = frozenset({
+    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
+    'int32', 'uint32', 'int64', 'uint64',
+})
+STRINGS = frozenset({'string', 'wstring'})
+FLOATS = frozenset({'float32', 'float64'})
+_DELIMITER = re.compile(r'^={3,}$', re.MULTILINE)
+_BUILTIN_TIME = 'int32 sec\nuint32 nanosec\n'
+_TYPE_NAME = re.compile(r'^([a-z][a-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$')
+_LIVE_PRIMITIVES = {'double': 'float64', 'float': 'float32', 'boolean': 'bool', 'octet': 'byte'}
+_LIVE_SEQUENCE = re.compile(r'^sequence<(.+?)(?:, (\d+))?>$')
+_LIVE_ARRAY = re.compile(r'^(.+)\[(\d+)\]$')
+
+
+@dataclass(frozen=True)
+class FieldType:
+    """One field of a message type: a primitive or ``pkg/Type``, maybe a fixed array or a sequence.
+
+    ``size`` is a fixed array's length or a bounded sequence's bound (None: unbounded).
+    """
+
+    base: str
+    array: str = ''  # '', 'fixed' or 'sequence'
+    size: int | None = None
+
+
+Definitions = dict[str, dict[str, FieldType]]
+"""Every type a message type uses, ``pkg/Type`` -> field name -> type, fields in order."""
+
+
+def short_name(type_name: str) -> str:
+    """``pkg/msg/Type`` (or ``pkg/Type``) as ``pkg/Type``, the key of ``Definitions``."""
+    parts = type_name.split('/')
+    return f'{parts[0]}/{parts[-1]}'
+
+
+def parse_definitions(schema_name: str, text: str) -> Definitions:
+    """Every type in a concatenated ros2msg schema, with its fields in order (mcap_ros2's parser)."""
+    from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
+
+    types: Definitions = {}
+    current = schema_name
+    for part in _DELIMITER.split(text):
+        lines = [line for line in part.splitlines() if line.strip()]
+        if lines and lines[0].startswith('MSG:'):
+            current, lines = lines[0].split(None, 1)[1].strip(), lines[1:]
+        package, name = current.split('/')[0], current.split('/')[-1]
+        spec = parse_message_string(package, name, '\n'.join(lines))
+        fields = {}
+        for item in spec.fields:
+            kind = item.type
+            base = kind.type if kind.is_primitive_type() else f'{kind.pkg_name}/{kind.type}'
+            array = '' if not kind.is_array else 'fixed' if kind.is_fixed_size_array() else 'sequence'
+            fields[item.name] = FieldType(base, array, kind.array_size)
+        types[f'{package}/{name}'] = fields
+    return types
+
+
+def message_types(reader) -> dict[str, tuple[str, Definitions]]:
+    """Topic -> (type name, every type its schema defines), from an open ``bag.Reader``."""
+    found: dict[str, tuple[str, Definitions]] = {}
+    time_type = parse_definitions('builtin_interfaces/msg/Time', _BUILTIN_TIME)['builtin_interfaces/Time']
+    for file in reader.files:
+        for channel in file.channels.values():
+            schema = file.schemas.get(channel.schema_id)
+            if channel.topic in found or schema is None or schema.encoding != 'ros2msg':
+                continue
+            types = {'builtin_interfaces/Time': time_type, 'builtin_interfaces/Duration': time_type}
+            types.update(parse_definitions(schema.name, schema.data.decode()))
+            found[channel.topic] = (schema.name, types)
+    return found
+
+
+def installed_message_class(type_name: str) -> type | None:
+    """The rosidl class of ``pkg/msg/Type``, or None when the name is not one or no such interface is installed.
+
+    Only a package with a ``msg`` subpackage is imported, and only its ``msg``
+    module: ``os/msg/system`` or ``antigravity/msg/X`` import nothing.
+    """
+    match = _TYPE_NAME.match(type_name) if isinstance(type_name, str) else None
+    if match is None:
+        return None
+    package, name = match.groups()
+    if f'{package}.msg' not in sys.modules and not _has_msg_subpackage(package):
+        return None
+    try:
+        module = importlib.import_module(f'{package}.msg')
+    except ImportError:
+        return None
+    found = getattr(module, name, None)
+    return found if isinstance(found, type) and type(found).__name__ == f'Metaclass_{name}' else None
+
+
+def _has_msg_subpackage(package: str) -> bool:
+    try:
+        spec = importlib.util.find_spec(package)  # a top-level name: found, not run
+    except (ImportError, ValueError):
+        return False
+    locations = spec.submodule_search_locations if spec is not None else None
+    return bool(locations) and any((Path(place) / 'msg' / '__init__.py').is_file() for place in locations)
+
+
+def live_types(cls: type) -> tuple[str, Definitions]:
+    """(type name, definitions) of an installed rosidl message class and every type its fields use.
+
+    :raises LookupError: when a field's type is not an installed interface.
+    """
+    package, name = cls.__module__.split('.')[0], cls.__name__
+    definitions: Definitions = {}
+    pending = [(f'{package}/{name}', cls)]
+    while pending:
+        key, current = pending.pop()
+        fields = {field: _live_field(text) for field, text in current.get_fields_and_field_types().items()}
+        definitions[key] = fields
+        for kind in fields.values():
+            if kind.base in definitions or kind.base in NUMERIC or kind.base in STRINGS or '/' not in kind.base:
+                continue
+            nested_package, _, nested_name = kind.base.partition('/')
+            nested = installed_message_class(f'{nested_package}/msg/{nested_name}')
+            if nested is None:
+                raise LookupError(f'{key} uses {kind.base}, which is not an installed interface')
+            pending.append((kind.base, nested))
+    return f'{package}/msg/{name}', definitions
+
+
+def _live_field(text: str) -> FieldType:
+    """A rosidl field type string (``double``, ``double[36]``, ``sequence<geometry_msgs/Point, 5>``)."""
+    sequence = _LIVE_SEQUENCE.match(text)
+    if sequence is not None:
+        return FieldType(_live_base(sequence.group(1)), 'sequence',
+                         int(sequence.group(2)) if sequence.group(2) else None)
+    array = _LIVE_ARRAY.match(text)
+    if array is not None:
+        return FieldType(_live_base(array.group(1)), 'fixed', int(array.group(2)))
+    return FieldType(_live_base(text))
+
+
+def _live_base(text: str) -> str:
+    if text.startswith(('string', 'wstring')):
+        return text.split('<', 1)[0]
+    return _LIVE_PRIMITIVES.get(text, text)
