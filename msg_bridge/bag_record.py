@@ -3,7 +3,10 @@
 A step row names its env, episode and step (DESIGN rule 3), so a gap in the
 step ids of an env is a lost message, whatever the transport said. A repeat
 (env_sim publishing its current step again) or an older row is not a loss,
-and the first row seen of an env only sets where it starts.
+and the first row seen of an env only sets where it starts. The rows counted
+are those the contract accepted (integral ids below 2**53, inside the announced
+env ranges); per-env state is keyed by env index through compact slots, so
+memory follows the number of envs seen, never the value of an index.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import numpy as np
 
 from msg_bridge.bag import COMPRESSIONS
 from msg_bridge.config import option, validate
+from msg_bridge.contract import ENV_INDEX, EPISODE, STEP
+from msg_bridge.env_slots import EnvSlots, grow_rows
 from msg_bridge.errors import ConfigError
 
 __all__ = ['RecorderConfig', 'TopicFilter', 'StepGaps', 'default_bag_name']
@@ -67,32 +72,40 @@ class TopicFilter:
 
 
 class StepGaps:
-    """Counts step rows missing between the rows seen of each env."""
+    """Counts step rows missing between the rows seen of each env.
 
-    def __init__(self) -> None:
-        self.last = np.full((0, 2), -1, dtype=np.int64)  # (episode, step) per env; -1: none yet
+    :param max_envs: envs followed at most; rows of further envs are not counted (``untracked``).
+    """
+
+    def __init__(self, max_envs: int = 1 << 20) -> None:
+        self.max_envs = max_envs
+        self.slots = EnvSlots()
+        self.last = np.full((0, 2), -1, dtype=np.int64)  # (episode, step) per slot; -1: none yet
         self.dropped = 0
+        self.untracked = 0
 
     def add(self, rows: np.ndarray) -> int:
-        """Take one message's rows; return how many rows went missing before them."""
+        """Take the good rows of one message (as ``step_faults`` passed them); return how many went missing before."""
+        if len(self.slots) >= self.max_envs:
+            known = np.isin(rows[:, ENV_INDEX].astype(np.int64), self.slots.env_index)
+            self.untracked += int(np.count_nonzero(~known))
+            rows = rows[known]
         if not len(rows):
             return 0
-        env = rows[:, 0].astype(np.int64)
-        if env.max() >= len(self.last):
-            grown = np.full((int(env.max()) + 1, 2), -1, dtype=np.int64)
-            grown[:len(self.last)] = self.last
-            self.last = grown
-        episode, step = rows[:, 1].astype(np.int64), rows[:, 2].astype(np.int64)
-        last_episode, last_step = self.last[env, 0], self.last[env, 1]
+        slot = self.slots.lookup(rows[:, ENV_INDEX])
+        self.last = grow_rows(self.last, len(self.slots), -1)
+        episode, step = rows[:, EPISODE].astype(np.int64), rows[:, STEP].astype(np.int64)
+        last_episode, last_step = self.last[slot, 0], self.last[slot, 1]
         known = last_episode >= 0
         newer = (episode > last_episode) | ((episode == last_episode) & (step > last_step))
         same_episode = known & newer & (episode == last_episode)
         later_episode = known & newer & (episode > last_episode)
         missing = np.where(same_episode, step - last_step - 1, 0)
-        # A later episode: the rows before this step are gone, and whole episodes in between count as one.
-        missing += np.where(later_episode, step + (episode - last_episode - 1), 0)
+        # A later episode: the rows before this step are gone, and episodes skipped whole count as one
+        # more (how many lie between is unknown: a restarted env node starts its ids at its start time).
+        missing += np.where(later_episode, step + np.minimum(episode - last_episode - 1, 1), 0)
         update = newer | ~known
-        self.last[env[update]] = np.column_stack([episode, step])[update]
+        self.last[slot[update]] = np.column_stack([episode, step])[update]
         gaps = int(missing.sum())
         self.dropped += gaps
         return gaps

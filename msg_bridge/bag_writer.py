@@ -61,7 +61,8 @@ class Writer:
     """Write a rosbag2 bag directory; a context manager, closed (metadata written) on exit.
 
     States: ``new``, ``open``, ``closed``, and ``failed`` once the disk refused a write:
-    the bag is then closed with what had reached the disk, and ``error`` says so.
+    the bag is then closed with what had reached the disk (``metadata`` describes
+    exactly that), and ``error`` says so.
 
     :param path: the bag directory; it must not exist or be empty (a bag is never overwritten).
     :param compression: chunk compression, ``zstd``, ``lz4`` or ``none``.
@@ -280,6 +281,7 @@ class Writer:
             text += f'; ending the bag failed too ({describe_write_error(second, self.path, "bag")})'
         else:
             text += f'; {self.path} is closed with the {self._committed.message_count} messages written before'
+        self.metadata = self._committed  # what the bag holds
         self.error = BagError(text)
 
     def _end_file(self) -> None:

@@ -11,6 +11,15 @@ into the bag's metadata. ``~/pause``, ``~/resume`` and ``~/split``
 (std_srvs/Trigger) control it; chunks are flushed every ``flush_period``, so
 a crash loses at most that much, and ``close()`` (SIGINT, SIGTERM) finishes
 the bag. Lost step messages are counted from gaps in the step ids.
+
+The recorder records what was on the wire, bad messages included; only its
+gap count trusts the contract: step rows are checked (against the recorded
+``/rl/env_info`` once heard) and the bad ones counted by kind, not followed.
+The output is checked writable at start-up (one line, exit 2). When the disk
+refuses a write (full, failing, read-only, over a size limit), the writer
+closes the bag with every message that reached the disk and its
+metadata.yaml; the recorder logs one error line and exits with status 1,
+so a launch file or supervisor sees that recording stopped.
 """
 
 from __future__ import annotations
@@ -20,13 +29,20 @@ from functools import partial
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from msg_bridge.bag import STEP_TOPIC, Writer, step_rows
+from msg_bridge.bag import Writer
 from msg_bridge.bag_record import RecorderConfig, StepGaps, TopicFilter
-from msg_bridge.errors import BagError, ConfigError
+from msg_bridge.codec import accept_steps, decode_env_info
+from msg_bridge.contract import EnvInfo, EnvRanges
+from msg_bridge.drops import DropCounter
+from msg_bridge.errors import BagError, ConfigError, InvalidMessage
 from msg_bridge.node_main import run_node
+from msg_bridge.outputs import check_writable
 from msg_bridge.params import declare_config
+from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
 
 __all__ = ['RecorderNode', 'main', 'qos_dict']
 
@@ -63,6 +79,7 @@ class RecorderNode(Node):
         self.config = declare_config(self, RecorderConfig)
         config = self.config
         self.wanted = TopicFilter(config.topics, config.regex)
+        check_writable(config.bag_path(), 'parameter output', directory=True)
         self.writer = Writer(config.bag_path(), compression=config.compression, chunk_size=config.chunk_size,
                              max_file_size=config.max_bag_size, max_duration=config.max_bag_duration)
         try:
@@ -72,12 +89,17 @@ class RecorderNode(Node):
         self.paused = config.start_paused
         self.recorded = 0
         self.gaps = StepGaps()
+        self.drops = DropCounter(self.get_logger().warning)
+        self.info: EnvInfo | None = None
+        self.envs = EnvRanges()
+        self.finished = False
+        self.exit_status = 0
         self.subscriptions_by_topic: dict[str, object] = {}
         self.create_service(Trigger, '~/pause', self.on_pause)
         self.create_service(Trigger, '~/resume', self.on_resume)
         self.create_service(Trigger, '~/split', self.on_split)
         self.create_timer(config.discovery_period, self.discover)
-        self.create_timer(config.flush_period, self.writer.flush)
+        self.create_timer(config.flush_period, self.flush)
         state = 'paused' if self.paused else 'recording'
         self.get_logger().info(f'{state} to {self.writer.path} (topics {config.topics!r}, regex {config.regex!r})')
 
@@ -110,15 +132,64 @@ class RecorderNode(Node):
                                f'{qos.durability.name.lower()})')
 
     def on_message(self, topic: str, data: bytes) -> None:
-        if self.paused:
+        if self.paused or self.writer.state != 'open':
             return
         if topic == STEP_TOPIC:
-            try:
-                self.gaps.add(step_rows(data))
-            except BagError as error:
-                self.get_logger().warning(f'{topic}: {error}', throttle_duration_sec=5.0)
-        self.writer.write(topic, data, self.get_clock().now().nanoseconds)
+            self.count_gaps(data)
+        elif topic == ENV_INFO_TOPIC:
+            self.take_env_info(data)
+        try:
+            self.writer.write(topic, data, self.get_clock().now().nanoseconds)
+        except BagError as error:
+            self.stop(error)
+            return
         self.recorded += 1
+
+    def count_gaps(self, data: bytes) -> None:
+        """Follow the step ids of the rows the contract accepts; count the others by kind (still recorded)."""
+        text = 'recorded, but not counted for gaps'
+        try:
+            msg = deserialize_message(data, Float64MultiArray)
+            batch, faults = accept_steps(msg, self.info, self.envs if self.envs.ranges else None)
+        except InvalidMessage as error:
+            self.drops.drop(STEP_TOPIC, error.kind, f'{text}: {error}')
+            return
+        except RuntimeError as error:  # bytes that are not CDR of the type: rclpy's RMWError
+            self.drops.drop(STEP_TOPIC, 'not CDR', f'{text}: step message of {len(data)} bytes ({error})')
+            return
+        self.drops.faults(STEP_TOPIC, faults, text)
+        self.gaps.add(batch.rows)
+
+    def take_env_info(self, data: bytes) -> None:
+        """Learn the env ranges the step rows must fall in, from the env_info being recorded."""
+        try:
+            info = decode_env_info(deserialize_message(data, String))
+        except InvalidMessage as error:
+            self.drops.drop(ENV_INFO_TOPIC, error.kind, f'recorded, but not used: {error}')
+            return
+        except RuntimeError as error:
+            self.drops.drop(ENV_INFO_TOPIC, 'not CDR', f'recorded, but not used: env_info message ({error})')
+            return
+        if self.info is not None and not self.info.same_problem(info):
+            self.drops.drop(ENV_INFO_TOPIC, 'env_info of another env',
+                            f'recorded, but not used: env_info of {info.env!r} while recording {self.info.env!r}')
+            return
+        self.info = self.info or info
+        self.envs.add(info)
+
+    def flush(self) -> None:
+        if self.writer.state != 'open':
+            return
+        try:
+            self.writer.flush()
+        except BagError as error:
+            self.stop(error)
+
+    def stop(self, error: BagError) -> None:
+        """The disk refused a write: the writer has closed the bag with what reached it; end the run."""
+        self.get_logger().error(f'stopped recording: {error}')
+        self.finished = True
+        self.exit_status = 1
 
     def _answer(self, response: Trigger.Response, message: str) -> Trigger.Response:
         response.success = True
@@ -135,20 +206,39 @@ class RecorderNode(Node):
         return self._answer(response, f'recording from {self.recorded} messages')
 
     def on_split(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        self.writer.split()
+        if self.writer.state != 'open':
+            response.message = f'not recording: the writer is {self.writer.state}'
+            return response
+        try:
+            self.writer.split()
+        except BagError as error:
+            self.stop(error)
+            response.message = str(error)
+            return response
         return self._answer(response, f'split: now writing {self.writer.metadata.files[-1].path}')
 
     def close(self) -> None:
-        self.writer.close()
-        topics = len(self.writer.topics)
+        try:
+            self.writer.close()
+        except BagError as error:
+            self.stop(error)
+        meta = self.writer.metadata
         self.get_logger().info(
-            f'closed {self.writer.path}: {self.recorded} messages on {topics} topics, '
-            f'{self.gaps.dropped} dropped step rows'
+            f'closed {self.writer.path}: {meta.message_count} messages on {len(meta.topics)} topics, '
+            f'{self.gaps.dropped} dropped step rows; not counted for gaps: {self.drops.summary()}'
         )
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(RecorderNode, args)
+    """Run the recorder; 2 for a bad parameter or output, 1 when the disk stopped the recording."""
+    nodes: list[RecorderNode] = []
+
+    def build() -> RecorderNode:
+        nodes.append(RecorderNode())
+        return nodes[-1]
+
+    status = run_node(build, args)
+    return status or (nodes[0].exit_status if nodes else 0)
 
 
 if __name__ == '__main__':
