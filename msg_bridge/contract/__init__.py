@@ -1,0 +1,64 @@
+"""The contract between env, learner, replay, recorder and offline tools, without ROS.
+
+Every row that crosses a process boundary is a float64 row in one of a few
+column layouts: a step row (``env_index, episode, step, reward, terminated,
+truncated, action[K], obs[D]``), an action row (``env_index, episode, step,
+action[K]``), a replay batch row and a ground-truth row. This module is the
+only place that spells those layouts and the env description (``EnvInfo``)
+that gives them meaning: the codec (ROS messages), the transitions pairing,
+the bags, the replay buffer, the learner and env sessions and the spec bridge
+all build and check rows through it.
+
+The validators check rows against the announced env description and return a
+``RowFaults``: a mask of the good rows and, per kind of fault, a count and one
+sentence naming the field and the value. A node keeps the good rows, drops the
+rest and warns once per kind; a strict reader raises the first fault. No
+ROS import here, so the pure cores can use the contract at full speed.
+"""
+
+from __future__ import annotations
+
+from msg_bridge.contract.env_info import EnvInfo, EnvRanges
+from msg_bridge.contract.layouts import (
+    ACTION,
+    ACTION_COLUMNS,
+    BATCH_REQUEST_COLUMNS,
+    ENV_INDEX,
+    EPISODE,
+    GROUND_TRUTH_COLUMNS,
+    MAX_EXACT_ID,
+    MAX_VECTOR_SIZE,
+    REPLAY_BATCH_COLUMNS,
+    REQUEST_ROW_LABEL,
+    REWARD,
+    ROW_LABEL,
+    STEP,
+    STEP_COLUMNS,
+    TERMINATED,
+    TRANSITION_ROW_LABEL,
+    TRUNCATED,
+    ActionBatch,
+    GroundTruthBatch,
+    StepBatch,
+    action_columns_label,
+    parse_columns_label,
+    replay_batch_columns_label,
+    split_step_rows,
+    step_columns_label,
+)
+from msg_bridge.contract.validators import (
+    RowFaults,
+    action_faults,
+    check_layout,
+    step_faults,
+    transition_faults,
+)
+
+__all__ = [
+    'MAX_EXACT_ID', 'ENV_INDEX', 'EPISODE', 'STEP', 'REWARD', 'TERMINATED', 'TRUNCATED', 'ACTION',
+    'STEP_COLUMNS', 'ACTION_COLUMNS', 'BATCH_REQUEST_COLUMNS', 'REPLAY_BATCH_COLUMNS', 'GROUND_TRUTH_COLUMNS',
+    'ROW_LABEL', 'MAX_VECTOR_SIZE', 'REQUEST_ROW_LABEL', 'TRANSITION_ROW_LABEL',
+    'step_columns_label', 'action_columns_label', 'replay_batch_columns_label', 'parse_columns_label',
+    'StepBatch', 'ActionBatch', 'GroundTruthBatch', 'EnvInfo', 'EnvRanges', 'RowFaults',
+    'step_faults', 'action_faults', 'transition_faults', 'check_layout', 'split_step_rows',
+]

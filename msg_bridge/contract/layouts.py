@@ -1,0 +1,150 @@
+"""The row layouts: column names and positions, labels, and the batches rows split into.
+
+Every row that crosses a process boundary is a float64 row in one of these
+layouts; this module is the only place that spells them.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from msg_bridge.errors import InvalidMessage
+
+MAX_EXACT_ID = 2**53
+"""Ids travel as float64, which holds every integer below this exactly."""
+
+ENV_INDEX, EPISODE, STEP, REWARD, TERMINATED, TRUNCATED, ACTION = range(7)
+"""Column positions in a step row; ``ACTION`` is where ``action[K]`` starts, ``obs[D]`` follows it."""
+STEP_COLUMNS = ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated')
+"""Scalar columns of a step row, before ``action[K]`` and ``obs[D]``."""
+ACTION_COLUMNS = ('env_index', 'episode', 'step')
+"""Scalar columns of an action row, before ``action[K]``."""
+BATCH_REQUEST_COLUMNS = ('client', 'request', 'batch_size')
+"""Columns of the one row of a replay batch request."""
+REPLAY_BATCH_COLUMNS = (
+    'client', 'request', 'slot', 'weight', 'env_index', 'episode', 'reward', 'terminated', 'truncated'
+)
+"""Scalar columns of a replay batch row, before ``action[K]``, ``obs[D]`` and ``next_obs[D]``."""
+GROUND_TRUTH_COLUMNS = ('env_index', 'episode', 'step', 'regret')
+"""Columns of a ground-truth row: what the env knows about the move into step row (env_index, episode, step)."""
+ROW_LABEL = 'env'
+REQUEST_ROW_LABEL = 'request'
+TRANSITION_ROW_LABEL = 'transition'
+MAX_VECTOR_SIZE = 1 << 20
+"""Widest action or observation vector a label may announce."""
+_VECTOR = re.compile(r'^(\w+)\[(\d{1,8})\]$')
+
+
+def step_columns_label(action_size: int, observation_size: int) -> str:
+    return ','.join(STEP_COLUMNS + (f'action[{action_size}]', f'obs[{observation_size}]'))
+
+
+def action_columns_label(action_size: int) -> str:
+    return ','.join(ACTION_COLUMNS + (f'action[{action_size}]',))
+
+
+def replay_batch_columns_label(action_size: int, observation_size: int) -> str:
+    return ','.join(REPLAY_BATCH_COLUMNS + (
+        f'action[{action_size}]', f'obs[{observation_size}]', f'next_obs[{observation_size}]'
+    ))
+
+
+def parse_columns_label(label: str, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str) -> list[int]:
+    """Check a column label such as ``env_index,...,action[1],obs[4]``; return the vector sizes.
+
+    :raises InvalidMessage: naming the label and what was expected.
+    """
+    parts = label.split(',')
+    if len(parts) != len(scalars) + len(vectors) or tuple(parts[: len(scalars)]) != scalars:
+        expected = ','.join(scalars + tuple(f'{name}[n]' for name in vectors))
+        raise InvalidMessage(f'{what}: layout.dim[1].label is {label[:200]!r}, expected {expected!r}',
+                             kind='layout')
+    sizes = []
+    for part, name in zip(parts[len(scalars):], vectors):
+        match = _VECTOR.match(part)
+        if match is None or match.group(1) != name or int(match.group(2)) > MAX_VECTOR_SIZE:
+            raise InvalidMessage(f'{what}: layout.dim[1].label column {part[:100]!r}, expected {name}[n] '
+                                 f'with n <= {MAX_VECTOR_SIZE}', kind='layout')
+        sizes.append(int(match.group(2)))
+    return sizes
+
+
+@dataclass(frozen=True)
+class StepBatch:
+    """One step of N envs, as the env publishes it (DESIGN rule 3).
+
+    Row i is env ``env_index[i]`` at ``step[i]`` of ``episode[i]``: the
+    observation it reached, the reward and flags of the transition into it, and
+    the action that produced it (NaN on step 0, where no action led there).
+    """
+
+    env_index: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    action: np.ndarray
+    observation: np.ndarray
+    rows: np.ndarray | None = field(default=None, compare=False, repr=False)
+    """The (N, 6 + K + D) rows these columns are views of, when decoded."""
+
+    def __len__(self) -> int:
+        return len(self.env_index)
+
+    def to_rows(self) -> np.ndarray:
+        """The (N, 6 + K + D) float64 rows of the batch, as they travel."""
+        count = len(self.env_index)
+        action = np.asarray(self.action, dtype=np.float64).reshape(count, -1)
+        observation = np.asarray(self.observation, dtype=np.float64).reshape(count, -1)
+        scalars = np.column_stack(
+            [self.env_index, self.episode, self.step, self.reward, self.terminated, self.truncated]
+        ).astype(np.float64)
+        return np.hstack([scalars.reshape(count, len(STEP_COLUMNS)), action, observation])
+
+
+@dataclass(frozen=True)
+class ActionBatch:
+    """Actions for N envs, each naming the (episode, step) it answers."""
+
+    env_index: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    action: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.env_index)
+
+    def select(self, mask: np.ndarray) -> ActionBatch:
+        return ActionBatch(self.env_index[mask], self.episode[mask], self.step[mask], self.action[mask])
+
+
+@dataclass(frozen=True)
+class GroundTruthBatch:
+    """What only the env knows about the last moves: the expected regret of each pull.
+
+    Row i belongs to the step row ``(env_index[i], episode[i], step[i])``, the
+    one that carries the action and reward of that pull. Envs that know no
+    such truth (every env but the bandits) publish none.
+    """
+
+    env_index: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+    regret: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.env_index)
+
+
+def split_step_rows(rows: np.ndarray, action_size: int) -> StepBatch:
+    """Split rows that passed ``step_faults`` into the columns of a batch (views where possible)."""
+    ids = rows[:, :STEP + 1].astype(np.int64)
+    flags = rows[:, TERMINATED:TRUNCATED + 1] == 1.0
+    return StepBatch(
+        ids[:, ENV_INDEX], ids[:, EPISODE], ids[:, STEP], rows[:, REWARD], flags[:, 0], flags[:, 1],
+        rows[:, ACTION:ACTION + action_size], rows[:, ACTION + action_size:], rows,
+    )

@@ -1,0 +1,225 @@
+"""Validators: rows checked against the layout and the env description, faults counted by kind.
+
+Each validator returns a ``RowFaults``: a mask of the good rows and, per kind
+of fault, a count and one sentence naming the field, the row and the value. A
+node keeps the good rows, drops the rest and warns once per kind; a strict
+reader raises the first fault.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from msg_bridge.contract.env_info import EnvInfo, EnvRanges
+from msg_bridge.contract.layouts import (
+    ACTION,
+    ACTION_COLUMNS,
+    ENV_INDEX,
+    EPISODE,
+    MAX_EXACT_ID,
+    REWARD,
+    STEP,
+    TERMINATED,
+    TRUNCATED,
+)
+from msg_bridge.errors import InvalidMessage
+
+
+@dataclass
+class RowFaults:
+    """What a validator found: ``ok`` marks the good rows; per kind, a count and the first explanation."""
+
+    ok: np.ndarray
+    counts: dict[str, int] = field(default_factory=dict)
+    first: dict[str, str] = field(default_factory=dict)
+
+    def __bool__(self) -> bool:
+        return bool(self.counts)
+
+    def raise_first(self) -> None:
+        """:raises InvalidMessage: the first fault found, if any."""
+        for kind, text in self.first.items():
+            raise InvalidMessage(text, kind=kind)
+
+
+class _Faults:
+    """Collects the bad rows of each kind for one validator call."""
+
+    def __init__(self, count: int, what: str) -> None:
+        self.result = RowFaults(np.ones(count, dtype=bool))
+        self.what = what
+
+    def add(self, kind: str, bad: np.ndarray, explain: Callable[[int], str]) -> None:
+        """Mark the rows ``bad`` (a row mask) as faulty of ``kind``, unless an earlier kind already did."""
+        bad = bad & self.result.ok
+        if not bad.any():
+            return
+        row = int(np.argmax(bad))
+        self.result.ok &= ~bad
+        self.result.counts[kind] = int(np.count_nonzero(bad))
+        self.result.first[kind] = f'{self.what}: {explain(row)}'
+
+    def ids(self, values: np.ndarray, name: str) -> None:
+        bad = ~((values >= 0) & (values < MAX_EXACT_ID) & (values == np.floor(values)))  # NaN is bad too
+        self.add(f'{name} invalid', bad,
+                 lambda row: f'{name} is {float(values[row])!r} in row {row}, expected an integer in [0, 2**53)')
+
+    def flags(self, values: np.ndarray, name: str) -> None:
+        self.add(f'{name} not a flag', (values != 0.0) & (values != 1.0),
+                 lambda row: f'{name} is {float(values[row])!r} in row {row}, expected 0 or 1')
+
+    def finite(self, values: np.ndarray, name: str, rows: np.ndarray | None = None) -> None:
+        """Rows whose ``values`` (one or more columns) hold NaN or infinity; only ``rows`` when given."""
+        bad = ~_per_row(np.isfinite(values))
+        if rows is not None:
+            bad &= rows
+        self.add(f'{name} not finite', bad,
+                 lambda row: f'{name} in row {row} is {_first_bad(values[row])!r}, expected finite numbers')
+
+    def discrete(self, values: np.ndarray, name: str, limit: int | None, rows: np.ndarray, kind: str) -> None:
+        """Rows (of ``rows``) whose ``values`` are not integers in [0, limit)."""
+        if limit is None:
+            return
+        inside = (values >= 0) & (values < limit) & (values == np.floor(values))
+        bad = rows & ~_per_row(inside)
+        self.add(kind, bad, lambda row: f'{name} in row {row} is {values[row].tolist()!r}, '
+                                        f'expected an integer in [0, {limit})')
+
+
+def _per_row(holds: np.ndarray) -> np.ndarray:
+    """Whether a condition holds in every column of each row, for one column or several."""
+    return holds if holds.ndim == 1 else holds.all(axis=1)
+
+
+def _first_bad(values: np.ndarray) -> float:
+    values = np.atleast_1d(values)
+    return float(values[~np.isfinite(values)][0])
+
+
+def check_layout(action_size: int, observation_size: int | None, info: EnvInfo | None, what: str) -> None:
+    """The vector sizes a message announces must be the env's.
+
+    :raises InvalidMessage: of kind ``layout differs from env_info``.
+    """
+    if info is None:
+        return
+    if action_size != info.action_size or observation_size not in (None, info.observation_size):
+        got = f'action[{action_size}]' + ('' if observation_size is None else f', obs[{observation_size}]')
+        expected = f'action[{info.action_size}]' + ('' if observation_size is None else
+                                                     f', obs[{info.observation_size}]')
+        raise InvalidMessage(f'{what}: columns {got}, but env_info of {info.env!r} announces {expected}',
+                             kind='layout differs from env_info')
+
+
+def _env_range(faults: _Faults, env_index: np.ndarray, info: EnvInfo | None, envs: EnvRanges | None) -> None:
+    if envs is not None:
+        inside, allowed = envs.contains(env_index), str(envs)
+    elif info is not None:
+        inside = (env_index >= info.first_env_index) & (env_index < info.env_limit)
+        allowed = f'[{info.first_env_index}, {info.env_limit})'
+    else:
+        return
+    faults.add('env_index out of range', ~inside,
+               lambda row: f'env_index is {float(env_index[row])!r} in row {row}, outside the announced {allowed}')
+
+
+def _observation_space(faults: _Faults, observation: np.ndarray, info: EnvInfo | None, name: str) -> None:
+    if info is None or info.num_states is None:
+        return
+    faults.discrete(observation, name, info.num_states, np.ones(len(observation), dtype=bool),
+                    f'{name} outside the space')
+
+
+def step_faults(rows: np.ndarray, action_size: int, info: EnvInfo | None = None, envs: EnvRanges | None = None,
+                what: str = 'step message') -> RowFaults:
+    """Check step rows (N, 6 + K + D), each against the layout and, when given, the env description.
+
+    :param envs: the env index ranges to accept (a learner hearing several env nodes); else ``info``'s own.
+    """
+    if _clean_steps(rows, action_size, info, envs):
+        return RowFaults(np.ones(len(rows), dtype=bool))
+    faults = _Faults(len(rows), what)
+    faults.ids(rows[:, ENV_INDEX], 'env_index')
+    faults.ids(rows[:, EPISODE], 'episode')
+    faults.ids(rows[:, STEP], 'step')
+    _env_range(faults, rows[:, ENV_INDEX], info, envs)
+    faults.finite(rows[:, REWARD], 'reward')
+    faults.flags(rows[:, TERMINATED], 'terminated')
+    faults.flags(rows[:, TRUNCATED], 'truncated')
+    action = rows[:, ACTION:ACTION + action_size]
+    first = rows[:, STEP] == 0
+    reset_broken = first & (~np.isnan(action).all(axis=1) | rows[:, REWARD:TRUNCATED + 1].any(axis=1))
+    faults.add('step 0 not a reset', reset_broken,
+               lambda row: f'row {row} is step 0 but has an action, a reward or a flag '
+                           '(step 0 has action NaN, reward 0, neither terminated nor truncated)')
+    faults.finite(action, 'action', ~first)
+    faults.discrete(action, 'action', info.num_actions if info else None, ~first, 'action out of range')
+    observation = rows[:, ACTION + action_size:]
+    faults.finite(observation, 'obs')
+    _observation_space(faults, observation, info, 'obs')
+    return faults.result
+
+
+def _clean_steps(rows: np.ndarray, action_size: int, info: EnvInfo | None, envs: EnvRanges | None) -> bool:
+    """A quick yes for the usual message, every row good; the per-kind pass of ``step_faults`` is the definition.
+
+    Few whole-array operations instead of one pass per kind: the learner pays this on every message.
+    """
+    if info is None or info.num_actions is None:
+        return False
+    ids = rows[:, :STEP + 1]
+    action = rows[:, ACTION:ACTION + action_size]
+    first = rows[:, STEP] == 0
+    if first.any() and not (np.isnan(action[first]).all() and not rows[first, REWARD:TRUNCATED + 1].any()):
+        return False
+    moved = action[~first] if first.any() else action
+    env_index = ids[:, ENV_INDEX]
+    inside = envs.contains(env_index) if envs is not None else (
+        (env_index >= info.first_env_index) & (env_index < info.env_limit))
+    flags = rows[:, TERMINATED:TRUNCATED + 1]
+    observation = rows[:, ACTION + action_size:]
+    return bool(
+        inside.all() and _in_range(ids, MAX_EXACT_ID) and _in_range(moved, info.num_actions)
+        and ((flags == 0.0) | (flags == 1.0)).all() and np.isfinite(rows[:, REWARD]).all()
+        and (_in_range(observation, info.num_states) if info.num_states is not None
+             else np.isfinite(observation).all())
+    )
+
+
+def _in_range(values: np.ndarray, limit: int) -> bool:
+    """Every value an integer in [0, limit) (NaN is not)."""
+    return bool((values == np.floor(values)).all() and (values >= 0).all() and (values < limit).all())
+
+
+def action_faults(rows: np.ndarray, info: EnvInfo | None = None, what: str = 'action message') -> RowFaults:
+    """Check action rows (N, 3 + K): integral ids, actions finite and, when discrete, in range."""
+    faults = _Faults(len(rows), what)
+    faults.ids(rows[:, ENV_INDEX], 'env_index')
+    faults.ids(rows[:, EPISODE], 'episode')
+    faults.ids(rows[:, STEP], 'step')
+    action = rows[:, len(ACTION_COLUMNS):]
+    everywhere = np.ones(len(rows), dtype=bool)
+    faults.finite(action, 'action')
+    faults.discrete(action, 'action', info.num_actions if info else None, everywhere, 'action out of range')
+    return faults.result
+
+
+def transition_faults(transitions, info: EnvInfo | None, what: str = 'transitions') -> RowFaults:
+    """Check transitions (a replay batch, a stored window) against the env: finite, actions and states in range.
+
+    :param transitions: a ``msg_bridge.transitions.Transitions``.
+    """
+    faults = _Faults(len(transitions), what)
+    everywhere = np.ones(len(transitions), dtype=bool)
+    faults.finite(transitions.reward, 'reward')
+    faults.finite(transitions.action, 'action')
+    faults.discrete(transitions.action, 'action', info.num_actions if info else None, everywhere,
+                    'action out of range')
+    faults.finite(transitions.observation, 'obs')
+    faults.finite(transitions.next_observation, 'next_obs')
+    _observation_space(faults, transitions.observation, info, 'obs')
+    _observation_space(faults, transitions.next_observation, info, 'next_obs')
+    return faults.result
