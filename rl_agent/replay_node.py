@@ -1,17 +1,32 @@
-"""The replay_buffer node: every transition of the step topic, kept, sampled and saved.
+"""The replay_buffer node: every transition of the step topic, checked, kept, sampled and saved.
 
-It subscribes to ``/rl/step`` beside the learner, rebuilds transitions with
-``msg_bridge.transitions.TransitionBuilder`` (so no transition spans a reset,
-DESIGN rule 3) and appends them to a ``ReplayStore``. A learner asks for a
-mini-batch with a one-row message on ``/rl/replay/request`` and gets it on
-``/rl/replay/batch`` (layouts in ``msg_bridge.codec`` and the README): plain
-topics of a standard type, because a service would need an interface of our
-own and one ament_python package cannot generate one (DESIGN rule 4).
+It learns the env from ``rl/env_info`` (latched, as the learner does) and
+checks every step message against it through the contract
+(``codec.accept_steps``): rows outside the announced env indices or the
+env's spaces are dropped and counted by kind, so nothing it stores can be
+outside the env. Good rows become transitions (``TransitionBuilder``, so no
+transition spans a reset, DESIGN rule 3) in a ``ReplayStore``; nothing is
+sampled before the env is known. A learner asks for a mini-batch with a
+one-row message on ``rl/replay/request`` and gets it on ``rl/replay/batch``
+(layouts in ``msg_bridge.contract`` and the README): plain topics of a
+standard type, because a service would need an interface of our own and one
+ament_python package cannot generate one (DESIGN rule 4).
 
-With ``persist_path`` the store is written atomically to that ``.npz`` every
-``persist_every`` transitions and on shutdown, and reloaded on start, so a
-SIGKILL loses only what came since the last write. ``~/stats``
-(std_srvs/Trigger) answers the counters as JSON.
+Requests are capped: a batch holds at most ``MAX_BATCH_SIZE`` rows and
+``MAX_BATCH_BYTES``, and each client gets a token bucket of ``request_burst``
+requests refilled at ``request_rate`` per second (``rl_agent.request_limiter``);
+a request beyond it is refused and counted, so one flooding client costs a
+decode per message and no sampling.
+
+With ``persist_path`` (checked writable at start-up) the store is written
+atomically to that ``.npz`` every ``persist_every`` transitions and on
+shutdown, and read back on start: a corrupt file is one line and exit 2; its
+rows are checked against the env once it is announced, rows outside its
+spaces are left out with one warning naming the file and the count, and a
+file of another env is left as it is while steps are ignored. A full or
+failing disk while persisting is one error line: the node keeps serving,
+retries at the next persist, and the file written before stays whole.
+``~/stats`` (std_srvs/Trigger) answers the counters as JSON.
 
 ``ReplayClient`` is the learner's side of the same two topics.
 """
@@ -23,33 +38,49 @@ import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from msg_bridge.codec import (
     BatchRequest,
+    EnvInfo,
     ReplayBatch,
-    StepBatch,
+    accept_steps,
     decode_batch_request,
+    decode_env_info,
     decode_replay_batch,
-    decode_step,
     encode_batch_request,
     encode_replay_batch,
 )
 from msg_bridge.config import option, validate
-from msg_bridge.errors import InvalidMessage
+from msg_bridge.contract import REPLAY_BATCH_COLUMNS, EnvRanges
+from msg_bridge.drops import DropCounter
+from msg_bridge.errors import InvalidMessage, PolicyFileError
 from msg_bridge.node_main import run_node
+from msg_bridge.outputs import check_writable, describe_write_error
 from msg_bridge.params import declare_config
-from msg_bridge.topics import REPLAY_BATCH_TOPIC, REPLAY_REQUEST_TOPIC, STEP_TOPIC, stream_qos
+from msg_bridge.topics import (
+    ENV_INFO_TOPIC,
+    REPLAY_BATCH_TOPIC,
+    REPLAY_REQUEST_TOPIC,
+    STEP_TOPIC,
+    latched_qos,
+    stream_qos,
+)
 from msg_bridge.transitions import TransitionBuilder, Transitions
-from rl_agent.replay_store import ReplayStore, stored_sizes
+from rl_agent.replay_file import read_replay
+from rl_agent.replay_store import ReplayStore
+from rl_agent.request_limiter import RequestLimiter
 
-__all__ = ['ReplayConfig', 'ReplayNode', 'ReplayClient', 'main']
+__all__ = ['ReplayConfig', 'ReplayNode', 'ReplayClient', 'MAX_BATCH_SIZE', 'MAX_BATCH_BYTES', 'main']
 
 MAX_BATCH_SIZE = 65_536
+MAX_BATCH_BYTES = 64 << 20
+"""Largest reply: a request for more rows than fit (for the env's widths) is refused."""
+MAX_ENV_NODES = 256
+"""Env nodes (index ranges) of one problem stored from; an env_info beyond them is dropped."""
 
 
 @dataclass
@@ -63,28 +94,38 @@ class ReplayConfig:
     persist_every: int = option(0, 'also write the file every this many added transitions (0: on shutdown)',
                                 low=0)
     qos_depth: int = option(100, 'history depth of the step, request and batch topics', low=1, high=100_000)
+    request_rate: float = option(2000.0, 'replay requests answered per second for each client (token bucket)',
+                                 low=0.01, high=1e6)
+    request_burst: int = option(256, 'replay requests a client may have answered at once before the rate applies',
+                                low=1, high=1_000_000)
 
     def __post_init__(self) -> None:
         validate(self)
 
 
 class ReplayNode(Node):
-    """Steps in, transitions stored, mini-batches out on request; the store saved to persist_path."""
+    """Steps in (checked against the env), transitions stored, mini-batches out on request, saved to persist_path."""
 
     def __init__(self) -> None:
         super().__init__('replay_buffer')
         self.config = declare_config(self, ReplayConfig)
+        self.drops = DropCounter(self.get_logger().warning)
+        self.limiter = RequestLimiter(self.config.request_rate, self.config.request_burst)
+        self.info: EnvInfo | None = None
+        self.envs = EnvRanges()
         self.store: ReplayStore | None = None
         self.builder: TransitionBuilder | None = None
-        self.refused = False  # steps of other widths than the loaded file's
-        self.invalid_messages = 0
+        self.early_step: Float64MultiArray | None = None
+        self.batch_cap = MAX_BATCH_SIZE
+        self.refused = False  # the file holds another env's transitions: steps ignored, file kept
         self.requests = 0
         self.saved_adds = 0
-        self.path = Path(self.config.persist_path) if self.config.persist_path else None
-        if self.path is not None and self.path.exists():
-            self.load()
+        self.failed_saves = 0
+        self.path = check_writable(self.config.persist_path, 'persist_path') if self.config.persist_path else None
+        self.file = read_replay(self.path, self.config.capacity) if self.path and self.path.exists() else None
         depth = self.config.qos_depth
         self.batch_publisher = self.create_publisher(Float64MultiArray, REPLAY_BATCH_TOPIC, stream_qos(depth))
+        self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos())
         self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth))
         self.create_subscription(Float64MultiArray, REPLAY_REQUEST_TOPIC, self.on_request, stream_qos(depth))
         self.create_service(Trigger, '~/stats', self.on_stats)
@@ -92,51 +133,71 @@ class ReplayNode(Node):
 
     def describe(self) -> str:
         if self.store is None:
-            return f'capacity {self.config.capacity}, waiting for {STEP_TOPIC}'
+            file = f', {self.file.rows} transitions read from {self.path}' if self.file is not None else ''
+            return f'capacity {self.config.capacity}{file}, waiting for {ENV_INFO_TOPIC}'
         stats = ' '.join(f'{name}={value}' for name, value in self.store.stats().items())
         return f'capacity {self.config.capacity}, {stats}'
 
-    def new_store(self, observation_size: int, action_size: int) -> ReplayStore:
-        config = self.config
-        return ReplayStore(config.capacity, observation_size, action_size, config.seed)
+    def on_env_info(self, msg: String) -> None:
+        try:
+            info = decode_env_info(msg)
+        except InvalidMessage as error:
+            self.drops.drop(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
+            return
+        if self.info is None:
+            self.start(info)
+        elif not info.same_problem(self.info):
+            self.drops.drop(ENV_INFO_TOPIC, 'another problem', f'ignored an env node serving another problem: '
+                            f'{info.env!r} obs[{info.observation_size}], storing {self.info.env!r}')
+        elif len(self.envs.ranges) >= MAX_ENV_NODES:
+            self.drops.drop(ENV_INFO_TOPIC, 'too many env nodes', f'ignored env node {info.first_env_index}: '
+                            f'already storing from {MAX_ENV_NODES}')
+        elif self.envs.add(info):
+            self.get_logger().info(f'storing envs {self.envs} of {info.env!r}')
 
-    def load(self) -> None:
-        """Rebuild the store from the replay file (its widths come from the file)."""
-        self.store = self.new_store(*stored_sizes(self.path))
-        self.store.load(self.path)
+    def start(self, info: EnvInfo) -> None:
+        """Build the store for the announced env, restore the replay file into it, and take the early step."""
+        self.info = info
+        self.envs.add(info)
+        config = self.config
+        self.store = ReplayStore(config.capacity, info.observation_size, info.action_size, config.seed)
+        row_bytes = 8 * (len(REPLAY_BATCH_COLUMNS) + info.action_size + 2 * info.observation_size)
+        self.batch_cap = max(1, min(MAX_BATCH_SIZE, MAX_BATCH_BYTES // row_bytes))
+        if self.file is not None:
+            self.restore(info)
+        self.builder = TransitionBuilder(info.action_size)
+        self.get_logger().info(f'storing transitions with obs[{info.observation_size}] action[{info.action_size}] '
+                               f'of {info.env!r} envs {self.envs}')
+        if self.early_step is not None:
+            self.on_step(self.early_step)
+            self.early_step = None
+
+    def restore(self, info: EnvInfo) -> None:
+        """Load the file read at start-up, leaving out (and counting) the rows outside the env's spaces."""
+        file, self.file = self.file, None
+        try:
+            faults = self.store.restore(file, info)
+        except PolicyFileError as error:
+            self.get_logger().error(f'{error}: steps ignored, the file is left as it is')
+            self.refused = True
+            return
+        left_out = sum(faults.counts.values())
+        self.drops.faults(str(self.path), faults, f'left out {left_out} of {len(faults.ok)} rows of {self.path}')
         self.saved_adds = self.store.adds
         self.get_logger().info(f'loaded {len(self.store)} transitions from {self.path}')
 
-    def start(self, batch: StepBatch) -> bool:
-        """Set up for the widths of the first step message; False for widths the loaded file cannot hold.
-
-        The widths come from the step layout itself rather than from the latched
-        env description, so storing starts with the first step that arrives.
-        """
-        observation_size, action_size = batch.observation.shape[1], batch.action.shape[1]
-        if self.store is None:
-            self.store = self.new_store(observation_size, action_size)
-        elif (self.store.observation_size, self.store.action_size) != (observation_size, action_size):
-            self.get_logger().error(
-                f'{self.path} holds obs[{self.store.observation_size}] action[{self.store.action_size}], '
-                f'{STEP_TOPIC} has obs[{observation_size}] action[{action_size}]: steps ignored'
-            )
-            self.refused = True
-            return False
-        self.builder = TransitionBuilder(action_size)
-        self.get_logger().info(f'storing transitions with obs[{observation_size}] action[{action_size}]')
-        return True
-
     def on_step(self, msg: Float64MultiArray) -> None:
+        if self.info is None:
+            self.early_step = msg  # stored as soon as the env description arrives
+            return
         if self.refused:
             return
         try:
-            batch = decode_step(msg)
+            batch, faults = accept_steps(msg, self.info, self.envs)
         except InvalidMessage as error:
-            self.warn_invalid(error)
+            self.drops.drop(STEP_TOPIC, error.kind, f'dropped a step message: {error}')
             return
-        if self.builder is None and not self.start(batch):
-            return
+        self.drops.faults(STEP_TOPIC, faults, 'dropped step rows')
         transitions, _ = self.builder.add(batch.rows)
         self.store.add(transitions)
         every = self.config.persist_every
@@ -145,40 +206,53 @@ class ReplayNode(Node):
 
     def on_request(self, msg: Float64MultiArray) -> None:
         try:
-            request = decode_batch_request(msg, max_batch_size=MAX_BATCH_SIZE)
+            request = decode_batch_request(msg, max_batch_size=self.batch_cap)
         except InvalidMessage as error:
-            self.warn_invalid(error)
+            self.drops.drop(REPLAY_REQUEST_TOPIC, error.kind, f'dropped a replay request: {error}')
             return
         self.requests += 1
+        refusal = self.limiter.refusal(request.client, time.monotonic())
+        if refusal is not None:
+            self.drops.drop(REPLAY_REQUEST_TOPIC, refusal, f'refused a replay request of client {request.client}: '
+                            f'more than {self.config.request_burst} at once or {self.config.request_rate}/s')
+            return
         if self.store is None or not len(self.store):
             return  # nothing to sample yet; the client gives up on the request after its timeout
-        sampled = self.store.sample_batch(request.batch_size or self.config.batch_size)
+        sampled = self.store.sample_batch(request.batch_size or min(self.config.batch_size, self.batch_cap))
         self.batch_publisher.publish(encode_replay_batch(ReplayBatch(
             request.client, request.request, sampled.transitions, sampled.indices, sampled.weights
         )))
 
-    def warn_invalid(self, error: InvalidMessage) -> None:
-        self.invalid_messages += 1
-        self.get_logger().warning(f'dropped message ({self.invalid_messages} so far): {error}',
-                                  throttle_duration_sec=5.0)
-
     def on_stats(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         stats = self.store.stats() if self.store is not None else {}
+        dropped = {f'{kind} on {topic}': count for (topic, kind), count in sorted(self.drops.counts.items())}
         response.success = self.store is not None
-        response.message = json.dumps({**stats, 'requests': self.requests, 'invalid': self.invalid_messages})
+        response.message = json.dumps({**stats, 'requests': self.requests, 'invalid': self.drops.total(),
+                                       'dropped': dropped})
         return response
 
     def save(self) -> None:
-        if self.path is None or self.store is None:
+        """Persist the store; on a disk error say so once, keep serving and try again ``persist_every`` later."""
+        if self.path is None or self.store is None or self.refused:
             return
-        self.store.save(self.path)
         self.saved_adds = self.store.adds
+        try:
+            self.store.save(self.path, self.info)
+        except OSError as error:
+            self.failed_saves += 1
+            if self.failed_saves == 1:
+                self.get_logger().error(f'{describe_write_error(error, self.path, "persist_path")}; still serving, '
+                                        f'the previous file is intact, retrying at each persist')
+            return
+        if self.failed_saves:
+            self.get_logger().info(f'persisted again after {self.failed_saves} failed writes')
+            self.failed_saves = 0
         self.get_logger().info(f'persisted {len(self.store)} transitions (adds={self.store.adds}) to {self.path}')
 
     def close(self) -> None:
         self.save()
         self.get_logger().info(f'stopping: {self.describe()}, requests={self.requests}, '
-                               f'invalid={self.invalid_messages}')
+                               f'dropped: {self.drops.summary()}')
 
 
 class ReplayClient:
@@ -187,17 +261,27 @@ class ReplayClient:
     A request is answered at most once; one not answered within ``timeout``
     seconds (an empty store answers nothing) stops counting, and at most
     ``max_pending`` wait at a time, so a slow replay node is never flooded.
+    Every reply is checked against the env (``decode_replay_batch(msg, info)``)
+    before ``on_batch`` sees it: a batch with a broken layout, other widths or
+    a row outside the env's spaces is dropped and counted, never learned from.
+    Until ``info`` is known nothing is handed on: pass it here, or set the
+    ``info`` attribute once the env is announced (the learner does).
 
     :param node: the node that owns the publisher and subscription.
     :param on_batch: called with the transitions of each reply to this client.
+    :param info: the env the transitions must fit.
+    :param drops: where dropped replies are counted (the learner's own, so its summary has them).
     """
 
     def __init__(self, node: Node, on_batch: Callable[[Transitions], None], *, batch_size: int,
-                 max_pending: int = 16, timeout: float = 1.0, qos_depth: int = 100) -> None:
+                 max_pending: int = 16, timeout: float = 1.0, qos_depth: int = 100, info: EnvInfo | None = None,
+                 drops: DropCounter | None = None) -> None:
         self.on_batch = on_batch
         self.batch_size = batch_size
         self.max_pending = max_pending
         self.timeout = timeout
+        self.info = info
+        self.drops = drops if drops is not None else DropCounter(node.get_logger().warning)
         self.client = random.SystemRandom().randrange(2**52)  # tells our replies from other learners'
         self.count = 0
         self.received = 0
@@ -222,10 +306,14 @@ class ReplayClient:
             self.publisher.publish(encode_batch_request(BatchRequest(self.client, self.count, self.batch_size)))
 
     def on_reply(self, msg: Float64MultiArray) -> None:
+        if self.info is None:
+            self.drops.drop(REPLAY_BATCH_TOPIC, 'before env_info', 'dropped a replay batch: the env is not known yet')
+            return
         try:
-            batch = decode_replay_batch(msg)
-        except InvalidMessage:
-            return  # the replay node logs what it sends; a broken reply is simply not used
+            batch = decode_replay_batch(msg, self.info)
+        except InvalidMessage as error:
+            self.drops.drop(REPLAY_BATCH_TOPIC, error.kind, f'dropped a replay batch: {error}')
+            return
         if batch.client != self.client or self.pending.pop(batch.request, None) is None:
             return
         self.received += 1

@@ -18,30 +18,26 @@ Sampling is uniform by default, from a seeded ``numpy.random.Generator``
 (Schaul et al., 2016, "Prioritized Experience Replay").
 
 The whole window can be written to and read back from a ``.npz`` file
-(atomically, no pickle), so a replay node survives restarts. No ROS import.
+(atomically, no pickle, read bounded and checked: ``rl_agent.replay_file``),
+so a replay node survives restarts; loading against the env's description
+leaves out every row outside its spaces. No ROS import.
 """
 
 from __future__ import annotations
 
-import io
-import json
 import os
-import zipfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from msg_bridge.contract import EnvInfo, RowFaults, transition_faults
 from msg_bridge.errors import PolicyFileError
 from msg_bridge.transitions import Transitions
-from rl_agent.policy_file import atomic_write
+from rl_agent.replay_file import COLUMNS, REPLAY_FORMAT_VERSION, ReplayFile, read_replay, write_replay
 from rl_agent.sum_tree import SumTree
 
-__all__ = ['ReplayStore', 'SampledBatch', 'REPLAY_FORMAT_VERSION', 'stored_sizes']
-
-REPLAY_FORMAT_VERSION = 1
-COLUMNS = tuple(Transitions.__dataclass_fields__)
-_META_KEY = 'replay_metadata'
+__all__ = ['ReplayStore', 'SampledBatch', 'REPLAY_FORMAT_VERSION']
 
 
 @dataclass(frozen=True)
@@ -207,82 +203,53 @@ class ReplayStore:
         records = self._oldest_first(self.records)
         return Transitions(*(np.ascontiguousarray(records[name]) for name in COLUMNS))
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the window, counters and sampler state to one ``.npz``, atomically."""
-        target = Path(path)
-        metadata = {
-            'format_version': REPLAY_FORMAT_VERSION, 'capacity': self.capacity,
-            'observation_size': self.observation_size, 'action_size': self.action_size,
-            **self.stats(), 'prioritized': self.prioritized, 'max_priority': self.max_priority,
-            'rng': self.rng.bit_generator.state,
-        }
-        contents = self.contents()
-        arrays = {name: getattr(contents, name) for name in COLUMNS}
-        if self.tree is not None:
-            arrays['priority'] = self._oldest_first(self.tree.leaves(np.arange(self.capacity)))
-        arrays[_META_KEY] = np.frombuffer(json.dumps(metadata).encode(), dtype=np.uint8)
-        atomic_write(target, lambda stream: np.savez(stream, **arrays))
-        return target
+    def save(self, path: str | os.PathLike, info: EnvInfo | None = None) -> Path:
+        """Write the window, counters and sampler state to one ``.npz``, atomically.
 
-    def load(self, path: str | os.PathLike) -> None:
+        :param info: the env the transitions come from, recorded so a restart on another env refuses the file.
+        :raises OSError: when it cannot be written; the file written before stays whole.
+        """
+        metadata = {
+            'capacity': self.capacity, 'observation_size': self.observation_size, 'action_size': self.action_size,
+            **self.stats(), 'prioritized': self.prioritized, 'max_priority': self.max_priority,
+            'rng': self.rng.bit_generator.state, 'env_info': asdict(info) if info is not None else None,
+        }
+        priority = self._oldest_first(self.tree.leaves(np.arange(self.capacity))) if self.tree is not None else None
+        return write_replay(Path(path), self.contents(), priority, metadata)
+
+    def load(self, path: str | os.PathLike, info: EnvInfo | None = None) -> RowFaults:
         """Replace the contents with a file written by ``save`` (its newest ``capacity`` rows).
 
-        :raises PolicyFileError: a missing, truncated or foreign file, or other widths.
+        :param info: the env the rows must fit; rows outside its spaces are left out (counted as drops).
+        :return: what was wrong with the rows left out.
+        :raises PolicyFileError: a missing, truncated, corrupt or foreign file, other widths, another env.
         """
-        arrays, metadata = _read(Path(path))
-        for name, width in (('observation_size', self.observation_size), ('action_size', self.action_size)):
-            if metadata.get(name) != width:
-                raise PolicyFileError(f'{path}: {name} is {metadata.get(name)!r}, this store has {width}')
-        for name, width in (('observation', self.observation_size), ('next_observation', self.observation_size),
-                            ('action', self.action_size)):
-            if arrays[name].ndim != 2 or arrays[name].shape[1] != width:
-                raise PolicyFileError(f'{path}: {name} has shape {arrays[name].shape}, expected (n, {width})')
+        return self.restore(read_replay(path, self.capacity), info)
+
+    def restore(self, file: ReplayFile, info: EnvInfo | None = None) -> RowFaults:
+        """Replace the contents with a replay file read by ``read_replay``; see ``load``."""
+        got = f'obs[{file.observation_size}] action[{file.action_size}]'
+        if (file.observation_size, file.action_size) != (self.observation_size, self.action_size):
+            raise PolicyFileError(f'{file.path} holds {got}, this store has '
+                                  f'obs[{self.observation_size}] action[{self.action_size}]')
+        if info is not None and file.env_info is not None and not file.env_info.same_problem(info):
+            raise PolicyFileError(f'{file.path} holds transitions of {file.env_info.env!r} '
+                                  f'{file.env_info.options}, the env is {info.env!r} {info.options}')
+        rng = np.random.default_rng()
+        try:
+            rng.bit_generator.state = file.metadata['rng']
+        except (TypeError, ValueError, KeyError) as error:
+            raise PolicyFileError(f'{file.path}: rng is not a {type(rng.bit_generator).__name__} state '
+                                  f'({error})') from None
+        faults = transition_faults(file.transitions, info, str(file.path))
         self._allocate()
         self.position = self.size = 0
-        if self.tree is not None:
-            self.tree = SumTree(self.capacity)
-        self.add(Transitions(*(arrays[name] for name in COLUMNS)))
-        if self.tree is not None and 'priority' in arrays:
-            kept = arrays['priority'][-self.size:] if self.size else arrays['priority'][:0]
-            self.tree.update(np.arange(self.size), kept)
-        self.max_priority = float(metadata.get('max_priority', 1.0))
-        self.adds, self.drops, self.samples = (int(metadata[key]) for key in ('adds', 'drops', 'samples'))
-        self.drops += max(0, len(arrays['reward']) - self.capacity)
-        self.rng.bit_generator.state = metadata['rng']
-
-
-def stored_sizes(path: str | os.PathLike) -> tuple[int, int]:
-    """The (observation_size, action_size) of a replay file, to build a store that can load it.
-
-    :raises PolicyFileError: when the file is not a replay file.
-    """
-    _, metadata = _read(Path(path), columns=())
-    return int(metadata['observation_size']), int(metadata['action_size'])
-
-
-def _read(path: Path, columns: tuple[str, ...] = COLUMNS + ('priority',)) -> tuple[dict[str, np.ndarray], dict]:
-    """The metadata and the named arrays (those present) of a replay file, checked for completeness."""
-    try:
-        with np.load(path, allow_pickle=False) as archive:
-            if _META_KEY not in archive.files:
-                raise PolicyFileError(f'{path}: not a replay file (no {_META_KEY})')
-            raw = archive[_META_KEY].tobytes()
-            arrays = {name: archive[name] for name in columns if name in archive.files}
-    except FileNotFoundError:
-        raise PolicyFileError(f'{path}: no such file') from None
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as error:
-        raise PolicyFileError(f'{path}: unreadable or truncated ({error})') from None
-    try:
-        metadata = json.load(io.BytesIO(raw))
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise PolicyFileError(f'{path}: replay metadata is not valid JSON ({error})') from None
-    version = metadata.get('format_version') if isinstance(metadata, dict) else None
-    if version != REPLAY_FORMAT_VERSION:
-        raise PolicyFileError(f'{path}: format_version is {version!r}, this build reads {REPLAY_FORMAT_VERSION}')
-    missing = [name for name in columns if name not in arrays and name != 'priority']
-    if missing:
-        raise PolicyFileError(f'{path}: replay columns missing: {", ".join(missing)}')
-    lengths = {name: len(arrays[name]) for name in arrays}
-    if len(set(lengths.values())) > 1:
-        raise PolicyFileError(f'{path}: replay columns have different lengths {lengths}')
-    return arrays, metadata
+        self.tree = SumTree(self.capacity) if self.prioritized else None
+        self.add(file.transitions.select(faults.ok))
+        if self.tree is not None and file.priority is not None:
+            self.tree.update(np.arange(self.size), file.priority[faults.ok])
+        self.max_priority = float(file.metadata.get('max_priority', 1.0))
+        self.adds, self.drops, self.samples = (file.metadata[key] for key in ('adds', 'drops', 'samples'))
+        self.drops += file.rows - self.size  # past the capacity, or outside the env
+        self.rng = rng
+        return faults

@@ -10,10 +10,12 @@ import pytest
 import rclpy
 from launch import wait_until
 from rclpy.experimental import EventsExecutor
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from test_replay_store import numbered
 
-from msg_bridge.codec import ActionBatch, step_array
+from msg_bridge.codec import ActionBatch, EnvInfo, encode_env_info, step_array
+from msg_bridge.topics import ENV_INFO_TOPIC, latched_qos
 from msg_bridge.transitions import TransitionBuilder
 from rl_agent.algorithms.planning import greedy
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
@@ -135,12 +137,17 @@ def spin_until(executor, condition, timeout: float, what: str) -> None:
     wait_until(lambda: executor.spin_once(timeout_sec=0.05) or condition(), timeout, what, poll=0.0)
 
 
+NUMBERED = EnvInfo('numbered', num_envs=3, observation_size=4, num_actions=2)
+"""The env ``numbered`` transitions fit: env index serial % 3, action serial % 2, obs[4] of any value."""
+
+
 def test_replay_node_serves_stored_transitions_to_the_client_that_asked(launch, ros_env, tmp_path, monkeypatch):
     path = tmp_path / 'replay.npz'
     stored = ReplayStore(50, 4)
     stored.add(numbered(0, 50))
     stored.save(path)
-    launch('replay_buffer', {'capacity': 50, 'persist_path': str(path)}).wait_for('loaded 50 transitions', 30)
+    replay = launch('replay_buffer', {'capacity': 50, 'persist_path': str(path)})
+    replay.wait_for('50 transitions read from', 30)
     for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE', 'RMW_IMPLEMENTATION'):
         monkeypatch.setenv(name, ros_env[name])
     rclpy.init()
@@ -148,8 +155,11 @@ def test_replay_node_serves_stored_transitions_to_the_client_that_asked(launch, 
         node = rclpy.create_node('replay_test_client')
         executor = EventsExecutor()
         executor.add_node(node)
+        node.create_publisher(String, ENV_INFO_TOPIC, latched_qos()).publish(encode_env_info(NUMBERED))
+        replay.wait_for('loaded 50 transitions', 30)  # only once the env is known, and checked against it
         big, small = [], []
-        clients = ReplayClient(node, big.append, batch_size=64), ReplayClient(node, small.append, batch_size=8)
+        clients = (ReplayClient(node, big.append, batch_size=64, info=NUMBERED),
+                   ReplayClient(node, small.append, batch_size=8, info=NUMBERED))
         spin_until(executor, lambda: all(client.connected for client in clients), 20, 'the replay node')
         clients[0].request(3)
         clients[1].request(1)
@@ -180,9 +190,9 @@ def test_replay_node_ignores_steps_of_other_widths_than_its_file(launch, tmp_pat
     stored.add(numbered(0, 50))
     stored.save(path)
     replay = launch('replay_buffer', {'capacity': 50, 'persist_path': str(path)})
-    replay.wait_for('loaded 50 transitions', timeout=30)
+    replay.wait_for('50 transitions read from', timeout=30)
     launch('env_sim', {'env': 'hallway', 'num_envs': 2})  # obs[1], the file holds obs[4]
-    replay.wait_for(r'holds obs\[4\] action\[1\], /rl/step has obs\[1\] action\[1\]: steps ignored', timeout=30)
+    replay.wait_for(r'holds obs\[4\] action\[1\], this store has obs\[1\] action\[1\]: steps ignored', timeout=30)
     replay.interrupt(timeout=3.0)
     again = ReplayStore(50, 4)
     again.load(path)

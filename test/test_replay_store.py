@@ -17,7 +17,7 @@ from msg_bridge.codec import (
 )
 from msg_bridge.errors import InvalidMessage, PolicyFileError
 from msg_bridge.transitions import TransitionBuilder, Transitions
-from rl_agent.replay_store import ReplayStore, stored_sizes
+from rl_agent.replay_store import ReplayStore
 from rl_agent.sum_tree import SumTree
 
 
@@ -176,7 +176,6 @@ def test_replay_store_save_and_load_round_trip(tmp_path):
     store.update_priorities(np.arange(6), np.arange(6.0))
     store.sample(3)
     store.save(tmp_path / 'replay.npz')
-    assert stored_sizes(tmp_path / 'replay.npz') == (4, 1)
     again = ReplayStore(6, 4, seed=0, prioritized=True)
     again.load(tmp_path / 'replay.npz')
     for name in Transitions.__dataclass_fields__:
@@ -199,7 +198,7 @@ def test_replay_store_load_refuses_truncated_and_foreign_files(tmp_path):
     with pytest.raises(PolicyFileError, match='not a replay file'):
         ReplayStore(6, 4).load(tmp_path / 'other.npz')
     store.save(path)
-    with pytest.raises(PolicyFileError, match='observation_size is 4, this store has 2'):
+    with pytest.raises(PolicyFileError, match=r'replay.npz holds obs\[4\] action\[1\], this store has obs\[2\]'):
         ReplayStore(6, 2).load(path)
 
 
