@@ -7,7 +7,11 @@ every topic has a ``type_description_hash``; ``custom_data`` and
 a YAML string holding a list with integer policies and the later keys are
 absent. ``load`` reads both (and the versions between); ``dump`` writes 9.
 Durations of 'infinite' are rmw's ``{sec: 9223372036, nsec: 854775807}``.
-No ROS import.
+
+The file is input: ``safe_yaml`` refuses anchors and aliases before building
+anything (a 3 KB file of nested aliases, "billion laughs", expands to
+gigabytes; rosbag2 never writes one) and files over ``MAX_YAML_BYTES``, and
+every field read is checked for its type. No ROS import.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ from msg_bridge.errors import BagError
 
 __all__ = [
     'VERSION',
+    'MAX_YAML_BYTES',
+    'safe_yaml',
     'METADATA_FILE',
     'INFINITE',
     'TopicInfo',
@@ -48,6 +54,28 @@ _DURATIONS = ('deadline', 'lifespan', 'liveliness_lease_duration')
 # libyaml's emitter and parser when PyYAML has them: every split file carries the metadata.
 _DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
 _LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+MAX_YAML_BYTES = 8 << 20
+"""Largest metadata.yaml read: a topic or a split file takes a few hundred bytes, so thousands of each fit in
+1 MiB; 8 MiB keeps a reader's memory bounded (PyYAML builds ~20x the text) whatever the file says."""
+
+
+def safe_yaml(text: str, what: str):
+    """Parse YAML that came from a file or a message: plain data only, no anchors or aliases, bounded in size.
+
+    :raises BagError: naming ``what`` for YAML that is too large, uses an anchor or an alias, or does not parse.
+    """
+    if len(text) > MAX_YAML_BYTES:
+        raise BagError(f'{what}: {len(text)} characters of YAML, more than the {MAX_YAML_BYTES} read')
+    try:
+        for event in yaml.parse(text, Loader=_LOADER):  # events are linear in the text: nothing expands here
+            if isinstance(event, yaml.AliasEvent) or getattr(event, 'anchor', None) is not None:
+                mark = event.start_mark
+                raise BagError(f'{what}: line {mark.line + 1}: YAML anchors and aliases are refused '
+                               '(rosbag2 writes none; nested aliases expand without bound)')
+        return yaml.load(text, Loader=_LOADER)
+    except (yaml.YAMLError, RecursionError) as error:
+        detail = ' '.join(str(error).split())[:300]
+        raise BagError(f'{what}: not YAML ({type(error).__name__}: {detail})') from None
 
 
 @dataclass
@@ -114,21 +142,30 @@ def _policy(name: str, value: Any) -> str:
     return 'unknown'
 
 
-def normalize_qos(profiles: Any) -> list[dict]:
-    """QoS profiles of any metadata version (a list, or Humble's YAML string) in version 9 form."""
+def normalize_qos(profiles: Any, what: str = 'offered_qos_profiles') -> list[dict]:
+    """QoS profiles of any metadata version (a list, or Humble's YAML string) in version 9 form.
+
+    :raises BagError: naming ``what`` when they are not a list of profiles.
+    """
     if isinstance(profiles, str):
-        profiles = yaml.safe_load(profiles) if profiles.strip() else []
-    result = []
-    for profile in profiles or []:
-        normal = qos_profile(depth=int(profile.get('depth', 0)))
-        for name in _POLICIES:
-            normal[name] = _policy(name, profile.get(name, 'system_default'))
-        for name in _DURATIONS:
-            value = profile.get(name) or INFINITE
-            normal[name] = {'sec': int(value.get('sec', 0)), 'nsec': int(value.get('nsec', 0))}
-        normal['avoid_ros_namespace_conventions'] = bool(profile.get('avoid_ros_namespace_conventions', False))
-        result.append(normal)
-    return result
+        profiles = safe_yaml(profiles, what) if profiles.strip() else []
+    if not isinstance(profiles, list | None) or not all(isinstance(p, dict) for p in profiles or []):
+        raise BagError(f'{what}: offered_qos_profiles is {str(profiles)[:200]!r}, expected a list of profiles')
+    try:
+        return [_profile(profile) for profile in profiles or []]
+    except (TypeError, ValueError, AttributeError) as error:
+        raise BagError(f'{what}: a QoS profile does not parse ({error})') from None
+
+
+def _profile(profile: dict) -> dict:
+    normal = qos_profile(depth=int(profile.get('depth', 0)))
+    for name in _POLICIES:
+        normal[name] = _policy(name, profile.get(name, 'system_default'))
+    for name in _DURATIONS:
+        value = profile.get(name) or INFINITE
+        normal[name] = {'sec': int(value.get('sec', 0)), 'nsec': int(value.get('nsec', 0))}
+    normal['avoid_ros_namespace_conventions'] = bool(profile.get('avoid_ros_namespace_conventions', False))
+    return normal
 
 
 def _as_dict(metadata: BagMetadata) -> dict:
@@ -176,24 +213,31 @@ def _nanoseconds(section: Any, key: str) -> int:
     return int((section or {}).get(key, 0) or 0)
 
 
-def _parse(info: dict) -> BagMetadata:
+def _text(value: Any, name: str) -> str:
+    if not isinstance(value, str):
+        raise TypeError(f'{name} is {str(value)[:100]!r}, expected a string')
+    return value
+
+
+def _parse(info: dict, what: str) -> BagMetadata:
     topics = []
     for entry in info.get('topics_with_message_count') or []:
         meta = entry['topic_metadata']
+        name = _text(meta['name'], 'topic name')
         topics.append(TopicInfo(
-            name=meta['name'], type=meta['type'],
-            serialization_format=meta.get('serialization_format', 'cdr'),
-            offered_qos_profiles=normalize_qos(meta.get('offered_qos_profiles')),
+            name=name, type=_text(meta['type'], f'type of {name}'),
+            serialization_format=_text(meta.get('serialization_format', 'cdr'), f'serialization_format of {name}'),
+            offered_qos_profiles=normalize_qos(meta.get('offered_qos_profiles'), f'{what}: topic {name}'),
             type_description_hash=meta.get('type_description_hash', '') or '',
             message_count=int(entry.get('message_count', 0)),
         ))
     files = [
-        FileInfo(entry['path'], _nanoseconds(entry.get('starting_time'), 'nanoseconds_since_epoch'),
+        FileInfo(_text(entry['path'], 'file path'), _nanoseconds(entry.get('starting_time'), 'nanoseconds_since_epoch'),
                  _nanoseconds(entry.get('duration'), 'nanoseconds'), int(entry.get('message_count', 0)))
         for entry in info.get('files') or []
     ]
     if not files:  # version < 5 lists only the paths
-        files = [FileInfo(name) for name in info.get('relative_file_paths') or []]
+        files = [FileInfo(_text(name, 'file path')) for name in info.get('relative_file_paths') or []]
     return BagMetadata(
         version=int(info.get('version', 0)),
         storage_identifier=info.get('storage_identifier', ''),
@@ -212,11 +256,15 @@ def _parse(info: dict) -> BagMetadata:
 def load(path: Path) -> BagMetadata:
     """Parse a ``metadata.yaml``.
 
-    :raises BagError: naming the file when it is not rosbag2 metadata.
+    :raises BagError: naming the file when it is not rosbag2 metadata, is too large, or uses YAML aliases.
     """
     try:
-        document = yaml.load(path.read_text(), Loader=_LOADER)
+        size = path.stat().st_size
+        if size > MAX_YAML_BYTES:
+            raise BagError(f'{path}: {size} bytes, more than the {MAX_YAML_BYTES} a metadata.yaml may have')
+        document = safe_yaml(path.read_text(errors='replace'), str(path))
         info = document['rosbag2_bagfile_information']
-        return _parse(info)
-    except (OSError, yaml.YAMLError, KeyError, TypeError, ValueError, AttributeError) as error:
-        raise BagError(f'{path}: not rosbag2 metadata ({type(error).__name__}: {error})') from None
+        return _parse(info, str(path))
+    except (OSError, KeyError, TypeError, ValueError, AttributeError) as error:
+        detail = ' '.join(str(error).split())[:300]
+        raise BagError(f'{path}: not rosbag2 metadata ({type(error).__name__}: {detail})') from None

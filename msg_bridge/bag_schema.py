@@ -17,16 +17,15 @@ reader's fast path parses the same layout back. No ROS import.
 from __future__ import annotations
 
 import json
-import os
 import re
 import struct
-import sys
 from functools import cache
 from pathlib import Path
 
 import numpy as np
 
 from msg_bridge.errors import BagError
+from msg_bridge.message_types import PACKAGE_NAME, TYPE_NAME, share_directories
 
 __all__ = [
     'DELIMITER',
@@ -48,20 +47,15 @@ _STRING_BOUND = re.compile(r'^w?string<=\d+$')
 CDR_LE_HEADER = b'\x00\x01\x00\x00'
 
 
-def share_directories() -> list[Path]:
-    """Where interface packages live: the ament prefixes, then this interpreter's prefix."""
-    prefixes = [p for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    prefixes.append(sys.prefix)
-    return [Path(prefix) / 'share' for prefix in dict.fromkeys(prefixes)]
-
-
 def _split(type_name: str) -> tuple[str, str, str]:
+    """Package, kind and name of ``pkg/msg/Type`` (or ``pkg/Type``), checked: they become a path."""
     parts = type_name.split('/')
     if len(parts) == 2:
-        return parts[0], 'msg', parts[1]
-    if len(parts) == 3:
-        return parts[0], parts[1], parts[2]
-    raise BagError(f'message type {type_name!r}: expected pkg/msg/Type')
+        parts.insert(1, 'msg')
+    if len(parts) != 3 or not PACKAGE_NAME.match(parts[0]) or parts[1] not in ('msg', 'srv', 'action') \
+            or not TYPE_NAME.match(parts[2]):
+        raise BagError(f'message type {type_name[:200]!r}: expected pkg/msg/Type')
+    return parts[0], parts[1], parts[2]
 
 
 def _interface_file(type_name: str, suffix: str) -> Path:

@@ -8,6 +8,9 @@ start offset, duration, pause). With ``clock`` > 0 it publishes the bag time
 on ``/clock`` for nodes run with ``use_sim_time``. Replaying a recorded env
 session into a learner in ``train`` mode trains it as the live env would.
 ``~/pause``, ``~/resume`` and ``~/play_next`` are std_srvs/Trigger services.
+Type names come from the bag, so classes come from
+``msg_bridge.message_types.message_class`` (installed interface packages
+only); a topic of any other type is not played, with a warning.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import time
 
 from rclpy.duration import Duration
+from rclpy.exceptions import InvalidTopicNameException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -23,10 +27,10 @@ from std_srvs.srv import Trigger
 from msg_bridge.bag import Reader
 from msg_bridge.bag_metadata import TopicInfo
 from msg_bridge.bag_play import Playback, PlayerConfig, parse_remap
-from msg_bridge.errors import BagError, ConfigError
+from msg_bridge.errors import BagError, ConfigError, InvalidMessage
+from msg_bridge.message_types import message_class
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
-from msg_bridge.recorder_node import message_class
 
 __all__ = ['PlayerNode', 'main', 'playback_qos']
 
@@ -63,12 +67,17 @@ class PlayerNode(Node):
         self.topics = [t for t in meta.topics if chosen is None or t.name in chosen]
         self.publishers_by_topic = {}
         for topic in self.topics:
-            cls = message_class(topic.type)
-            if cls is None:
-                self.get_logger().warning(f'not playing {topic.name}: type {topic.type} is not installed')
+            try:
+                cls = message_class(topic.type)
+            except InvalidMessage as error:
+                self.get_logger().warning(f'not playing {topic.name}: {error}')
                 continue
-            self.publishers_by_topic[topic.name] = self.create_publisher(
-                cls, self.remap.get(topic.name, topic.name), playback_qos(topic, config.qos_depth))
+            name = self.remap.get(topic.name, topic.name)
+            try:
+                self.publishers_by_topic[topic.name] = self.create_publisher(
+                    cls, name, playback_qos(topic, config.qos_depth))
+            except InvalidTopicNameException:
+                self.get_logger().warning(f'not playing {topic.name}: {name[:200]!r} is not a valid topic name')
         self.start = meta.starting_time + int(config.start_offset * NS)
         self.end = self.start + int(config.duration * NS) if config.duration else None
         self.playback: Playback | None = None

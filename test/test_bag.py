@@ -31,7 +31,7 @@ from msg_bridge.transitions import pair_rows
 FLOAT_ARRAY = 'std_msgs/msg/Float64MultiArray'
 STRING = 'std_msgs/msg/String'
 SHARE = Path(sys.prefix) / 'share' / 'std_msgs' / 'msg'
-INFO = EnvInfo(env='hallway', num_envs=3, observation_size=1, num_actions=2, num_states=11)
+INFO = EnvInfo(env='hallway', num_envs=3, observation_size=1, num_actions=2)  # observations are positions
 
 
 def step_rows(steps: int, num_envs: int = 3, episode_length: int = 5) -> list[np.ndarray]:
@@ -249,8 +249,10 @@ def test_bag_bad_input_names_the_file(tmp_path):
     shutil.copytree(path, unknown)
     file = unknown / 'run_0.mcap'
     file.write_bytes(file.read_bytes().replace(b'\x03\x00\x00\x00lz4', b'\x03\x00\x00\x00zzz'))
+    with pytest.warns(BagWarning, match=r"run_0\.mcap: chunk at byte \d+ uses compression 'zzz'.*; skipped"):
+        assert len(read_steps(unknown)) == 0
     with pytest.raises(BagError, match=r"run_0\.mcap: chunk at byte \d+ uses compression 'zzz'"):
-        read_steps(unknown)
+        read_steps(unknown, strict=True)
 
     corrupt = tmp_path / 'corrupt'
     shutil.copytree(path, corrupt)
