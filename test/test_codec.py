@@ -12,6 +12,8 @@ from msg_bridge.codec import (
     ActionBatch,
     EnvInfo,
     StepBatch,
+    accept_actions,
+    accept_steps,
     decode_action,
     decode_env_info,
     decode_step,
@@ -19,7 +21,10 @@ from msg_bridge.codec import (
     encode_env_info,
     encode_step,
 )
+from msg_bridge.contract import EnvRanges
 from msg_bridge.errors import InvalidMessage
+
+FOUR_ACTIONS = EnvInfo(env='FrozenLake-v1', num_envs=4, observation_size=2, num_actions=4)
 
 
 def make_steps(count: int = 5, obs_size: int = 4, action_size: int = 1, seed: int = 0) -> StepBatch:
@@ -60,7 +65,7 @@ def test_step_layout_is_self_describing():
 def test_action_round_trip_is_exact():
     batch = ActionBatch(np.arange(4), np.array([0, 7, 2**50, 3]), np.array([0, 1, 99, 5]),
                         np.array([[0.0], [1.0], [3.0], [2.0]]))
-    decoded = decode_action(encode_action(batch), num_envs=4, num_actions=4)
+    decoded = decode_action(encode_action(batch), FOUR_ACTIONS)
     for name in ('env_index', 'episode', 'step', 'action'):
         np.testing.assert_array_equal(getattr(decoded, name), getattr(batch, name))
 
@@ -92,16 +97,52 @@ def step_message(**changes) -> Float64MultiArray:
 ])
 def test_step_decode_names_the_bad_field(column, value, field):
     msg = corrupt(step_message(step=np.array([3, 4, 5])), column, value)
-    with pytest.raises(InvalidMessage, match=field):
+    with pytest.raises(InvalidMessage, match=field) as raised:
         decode_step(msg)
+    assert 'row 0' in str(raised.value) and repr(float(value)) in str(raised.value)
+    assert raised.value.kind.startswith(field)
 
 
 def test_step_decode_rejects_out_of_range_env_and_action():
     msg = step_message(step=np.array([3, 4, 5]), action=np.array([[0.0], [1.0], [7.0]]))
-    with pytest.raises(InvalidMessage, match=r'action in row 2 is 7.0, expected an integer in \[0, 4\)'):
-        decode_step(msg, num_actions=4)
-    with pytest.raises(InvalidMessage, match=r'env_index is 2.0 in row 2'):
-        decode_step(msg, num_envs=2)
+    with pytest.raises(InvalidMessage, match=r'action in row 2 is \[7.0\], expected an integer in \[0, 4\)'):
+        decode_step(msg, FOUR_ACTIONS)
+    two_envs = EnvInfo(env='FrozenLake-v1', num_envs=2, observation_size=2)
+    with pytest.raises(InvalidMessage, match=r'env_index is 2.0 in row 2, outside the announced \[0, 2\)'):
+        decode_step(msg, two_envs)
+    envs = EnvRanges()
+    envs.add(two_envs)
+    envs.add(EnvInfo(env='FrozenLake-v1', num_envs=1, observation_size=2, first_env_index=2))
+    assert decode_step(msg, two_envs, envs).env_index.tolist() == [0, 1, 2]  # a second env node hosts env 2
+
+
+def test_step_accept_keeps_the_good_rows_and_counts_the_others():
+    msg = step_message(step=np.array([3, 4, 5]), action=np.array([[0.0], [9.0], [1.0]]))
+    msg = corrupt(msg, 3, np.inf, row=2)
+    batch, faults = accept_steps(msg, FOUR_ACTIONS)
+    assert batch.step.tolist() == [3] and batch.rows.shape == (1, 9)
+    assert faults.ok.tolist() == [True, False, False]
+    assert faults.counts == {'action out of range': 1, 'reward not finite': 1}
+    assert faults.first['reward not finite'] == 'step message: reward in row 2 is inf, expected finite numbers'
+
+
+def test_step_decode_rejects_another_envs_layout():
+    msg = step_message(step=np.array([3, 4, 5]))
+    info = EnvInfo(env='FrozenLake-v1', num_envs=4, observation_size=1, num_actions=4, num_states=16)
+    with pytest.raises(InvalidMessage, match=r"step message: columns action\[1\], obs\[2\], but env_info of "
+                                             r"'FrozenLake-v1' announces action\[1\], obs\[1\]") as raised:
+        accept_steps(msg, info)
+    assert raised.value.kind == 'layout differs from env_info'
+
+
+def test_step_decode_rejects_observations_outside_a_tabular_space():
+    info = EnvInfo(env='FrozenLake-v1', num_envs=4, observation_size=2, num_actions=4, num_states=16)
+    observation = np.array([[0.0, 15.0], [-1.0, 3.0], [2.5, 3.0]])
+    batch, faults = accept_steps(step_message(step=np.array([3, 4, 5]), observation=observation), info)
+    assert batch.observation.tolist() == [[0.0, 15.0]]
+    assert faults.counts == {'obs outside the space': 2}
+    assert faults.first['obs outside the space'] == ('step message: obs in row 1 is [-1.0, 3.0], expected an '
+                                                     'integer in [0, 16)')
 
 
 def test_step_decode_rejects_a_nan_action_after_step_0_and_an_action_on_step_0():
@@ -110,8 +151,9 @@ def test_step_decode_rejects_a_nan_action_after_step_0_and_an_action_on_step_0()
         decode_step(msg)
     msg = step_message(step=np.array([0, 4, 5]), action=np.array([[1.0], [0.0], [1.0]]),
                        reward=np.zeros(3), terminated=np.zeros(3, bool), truncated=np.zeros(3, bool))
-    with pytest.raises(InvalidMessage, match='step 0 must be NaN'):
+    with pytest.raises(InvalidMessage, match='row 0 is step 0 but has an action, a reward or a flag') as raised:
         decode_step(msg)
+    assert raised.value.kind == 'step 0 not a reset'
 
 
 @pytest.mark.parametrize('mutate,field', [
@@ -133,8 +175,13 @@ def test_step_decode_rejects_a_broken_layout(mutate, field):
 
 def test_action_decode_rejects_bad_rows():
     msg = encode_action(ActionBatch(np.arange(2), np.zeros(2, int), np.ones(2, int), np.array([[1.0], [5.0]])))
-    with pytest.raises(InvalidMessage, match=r'action message: action in row 1 is 5.0'):
-        decode_action(msg, num_actions=2)
+    two_actions = EnvInfo(env='hallway', num_envs=2, observation_size=1, num_actions=2)
+    with pytest.raises(InvalidMessage, match=r'action message: action in row 1 is \[5.0\]'):
+        decode_action(msg, two_actions)
+    actions, faults = accept_actions(msg, two_actions)
+    assert actions.action.tolist() == [[1.0]] and faults.counts == {'action out of range': 1}
+    with pytest.raises(InvalidMessage, match=r"columns action\[1\], but env_info of 'x' announces action\[2\]"):
+        accept_actions(msg, EnvInfo(env='x', num_envs=2, observation_size=1, action_size=2))
     with pytest.raises(InvalidMessage, match='step message: layout'):
         decode_step(msg)
     bad = Float64MultiArray()

@@ -1,27 +1,76 @@
-"""Property-based checks of the codec: random arrays and layouts never crash it, never slip through.
+"""Property-based checks of the codec and the contract: random rows and layouts never crash it, never slip through.
 
-Hypothesis builds step and action messages from random rows and random
-layouts. Every message either decodes to exactly the rows that were sent and
-satisfy the documented rules, or is refused with InvalidMessage; any other
-exception, or an accepted message that breaks a rule, fails the test.
+Hypothesis builds step and action messages from random rows (ids, flags,
+rewards, actions and observations, now and then junk: NaN, infinities,
+fractions, negative and huge values) under random layouts, and a random env
+description and set of announced env ranges. For every message:
+
+- ``accept_steps`` / ``accept_actions`` raise nothing but InvalidMessage, and
+  raise it exactly when the layout itself is broken or differs from the env's;
+- otherwise the rows they keep are exactly the sent rows that satisfy the
+  documented rules, as an independent per-row predicate written here states
+  them, and every dropped row breaks at least one rule: the one its kind names;
+- ``decode_step`` / ``decode_action`` (strict) raise exactly when a row is bad.
+
+Bounded in CI; ``HYPOTHESIS_EXAMPLES=5000`` runs more examples per test.
 """
 
 from __future__ import annotations
 
 import array
+import math
+import os
+import re
+from dataclasses import dataclass
 
 import numpy as np
-from hypothesis import given, settings
+import pytest
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from msg_bridge.codec import decode_action, decode_step
+from msg_bridge.codec import accept_actions, accept_steps, decode_action, decode_step
+from msg_bridge.contract import EnvInfo, EnvRanges
 from msg_bridge.errors import InvalidMessage
 
-JUNK = st.sampled_from([-1.0, 0.5, 2.0**53, np.nan, np.inf, -np.inf, 7.0])
+EXAMPLES = int(os.environ.get('HYPOTHESIS_EXAMPLES', '300'))
+NAN, INF = float('nan'), float('inf')
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
-STEP_LABEL = 'env_index,episode,step,reward,terminated,truncated,action[1],obs[2]'
-ACTION_LABEL = 'env_index,episode,step,action[1]'
+JUNK_ID = st.sampled_from([-1.0, 0.5, 2.0**53, 2.0**53 - 1, -0.0, NAN, INF, -INF, 1e300])
+JUNK_FLAG = st.sampled_from([0.5, 2.0, -1.0, NAN, INF])
+JUNK_VALUE = st.sampled_from([NAN, INF, -INF, -1.0, 0.5, 2.5, 3.0, 6.0, 1e300])
+
+
+@dataclass(frozen=True)
+class Problem:
+    """What the receiver knows: the sizes, the env description (if any) and the announced env ranges."""
+
+    action_size: int
+    observation_size: int
+    info: EnvInfo | None
+    envs: EnvRanges | None
+    ranges: list[tuple[int, int]] | None
+    """The env index ranges rows must fall in, as the test built them (None: no range known)."""
+
+
+@st.composite
+def problems(draw) -> Problem:
+    action_size, observation_size = draw(st.integers(1, 2)), draw(st.integers(1, 2))
+    spans = draw(st.lists(st.tuples(st.integers(0, 6), st.integers(1, 3)), min_size=1, max_size=3))
+    info = None
+    if draw(st.integers(0, 4)):
+        info = EnvInfo(env='prop', num_envs=spans[0][1], first_env_index=spans[0][0],
+                       observation_size=observation_size, action_size=action_size,
+                       num_actions=draw(st.sampled_from([None, 3])), num_states=draw(st.sampled_from([None, 6])))
+    envs, ranges = None, None
+    if draw(st.booleans()):
+        envs = EnvRanges()
+        for first, count in spans:
+            envs.add(EnvInfo(env='prop', num_envs=count, first_env_index=first, observation_size=observation_size))
+        ranges = [(first, first + count) for first, count in spans]
+    elif info is not None:
+        ranges = [(info.first_env_index, info.env_limit)]
+    return Problem(action_size, observation_size, info, envs, ranges)
 
 
 def rarely(draw) -> bool:
@@ -29,76 +78,186 @@ def rarely(draw) -> bool:
     return draw(st.integers(0, 29)) == 29
 
 
-def column_values(label: str) -> list[st.SearchStrategy]:
-    small_id = st.integers(0, 5).map(float)
-    if label == STEP_LABEL:
-        flag = st.sampled_from([0.0, 1.0])
-        return [small_id, small_id, small_id, st.floats(-10, 10), flag, flag,
-                st.sampled_from([0.0, 1.0, 2.0, np.nan]), st.floats(-5, 5), st.floats(-5, 5)]
-    return [small_id, small_id, small_id, st.sampled_from([0.0, 1.0, 2.0])]
+def cell(draw, good: st.SearchStrategy, junk: st.SearchStrategy) -> float:
+    """Mostly a good value, one time in ten a junk one."""
+    return draw(junk if draw(st.integers(0, 9)) == 0 else good)
+
+
+def env_index(problem: Problem) -> st.SearchStrategy:
+    """Mostly an announced env index, so that the later rules get rows to judge; else any small one."""
+    if problem.ranges is None:
+        return st.integers(0, 8).map(float)
+    inside = st.sampled_from([float(index) for first, limit in problem.ranges for index in range(first, limit)])
+    return st.one_of(inside, inside, inside, st.integers(0, 10).map(float))
+
+
+def step_row(draw, problem: Problem, action_size: int, observation_size: int) -> list[float]:
+    info = problem.info
+    small_id, flag = st.integers(0, 8).map(float), st.sampled_from([0.0, 1.0])
+    action = st.sampled_from([0.0, 1.0, 2.0]) if info and info.num_actions else st.floats(-5, 5)
+    observation = st.integers(0, 5).map(float) if info and info.num_states else st.floats(-5, 5)
+    return ([cell(draw, env_index(problem), JUNK_ID)] + [cell(draw, small_id, JUNK_ID) for _ in range(2)]
+            + [cell(draw, st.floats(-10, 10), JUNK_VALUE)]
+            + [cell(draw, flag, JUNK_FLAG) for _ in range(2)]
+            + [cell(draw, action, JUNK_VALUE) for _ in range(action_size)]
+            + [cell(draw, observation, JUNK_VALUE) for _ in range(observation_size)])
+
+
+def action_row(draw, problem: Problem, action_size: int) -> list[float]:
+    info = problem.info
+    action = st.sampled_from([0.0, 1.0, 2.0]) if info and info.num_actions else st.floats(-5, 5)
+    return ([cell(draw, st.integers(0, 8).map(float), JUNK_ID) for _ in range(3)]
+            + [cell(draw, action, JUNK_VALUE) for _ in range(action_size)])
+
+
+def keep_the_reset_rule(data: np.ndarray, action_size: int) -> None:
+    """Make step-0 rows resets and give later rows an action, so that whole messages are often accepted."""
+    first = data[:, 2] == 0
+    data[first, 3:6] = 0.0
+    data[first, 6:6 + action_size] = NAN
+    later = data[~first]
+    later[:, 6:6 + action_size] = np.where(np.isnan(later[:, 6:6 + action_size]), 1.0, later[:, 6:6 + action_size])
+    data[~first] = later
 
 
 @st.composite
-def messages(draw):
-    """A step or action message, well formed or broken in one or more places."""
+def messages(draw, kind: str):
+    """A step or action message for a random problem: (problem, msg, rows sent, action size, layout broken)."""
+    problem = draw(problems())
+    action_size, observation_size = problem.action_size + rarely(draw), problem.observation_size + rarely(draw)
+    info = problem.info  # a layout differing from the env's is refused whole (an action message has no obs)
+    broken = info is not None and (action_size != info.action_size
+                                   or (kind == 'step' and observation_size != info.observation_size))
+    count = draw(st.integers(0, 6))
     if rarely(draw):
-        label = draw(st.text(alphabet='abenvx_,[]0123456789', max_size=60))
-        columns = [ANY_FLOAT] * draw(st.integers(0, 9))
+        label = draw(st.text(alphabet='abenvx_,[]0123456789', max_size=60))  # never a valid label: no 'p'
+        width, broken = draw(st.integers(0, 9)), True
+        data = np.array([[draw(ANY_FLOAT) for _ in range(width)] for _ in range(count)]).reshape(count, width)
+    elif kind == 'step':
+        label = ('env_index,episode,step,reward,terminated,truncated,'
+                 f'action[{action_size}],obs[{observation_size}]')
+        data = np.array([step_row(draw, problem, action_size, observation_size) for _ in range(count)])
+        data = data.reshape(count, 6 + action_size + observation_size)
+        if draw(st.integers(0, 3)):
+            keep_the_reset_rule(data, action_size)
     else:
-        label = draw(st.sampled_from([STEP_LABEL, ACTION_LABEL]))
-        columns = column_values(label)
-    count, width = draw(st.integers(0, 6)), len(columns)
-    data = np.array([[draw(JUNK if rarely(draw) else column) for column in columns] for _ in range(count)])
-    data = data.reshape(count, width)
-    if label == STEP_LABEL and not rarely(draw):  # mostly keep the step-0 rule, to reach acceptance
-        first = data[:, 2] == 0
-        data[first, 3:6] = 0.0
-        data[first, 6] = np.nan
-        data[~first & np.isnan(data[:, 6]), 6] = 1.0
+        label = f'env_index,episode,step,action[{action_size}]'
+        data = np.array([action_row(draw, problem, action_size) for _ in range(count)]).reshape(count, 3 + action_size)
+    width = data.shape[1]
+    row_label, count_delta, width_delta = 'rows' if rarely(draw) else 'env', rarely(draw), rarely(draw)
+    one_dim, offset = rarely(draw), int(rarely(draw))
+    broken = broken or row_label != 'env' or count_delta or width_delta or one_dim or offset
     msg = Float64MultiArray()
-    dims = [
-        MultiArrayDimension(label='rows' if rarely(draw) else 'env', size=count + rarely(draw), stride=count * width),
-        MultiArrayDimension(label=label, size=width + rarely(draw), stride=width),
-    ]
-    msg.layout.dim = dims[:1] if rarely(draw) else dims
-    msg.layout.data_offset = int(rarely(draw))
+    dims = [MultiArrayDimension(label=row_label, size=count + count_delta, stride=count * width),
+            MultiArrayDimension(label=label, size=width + width_delta, stride=width)]
+    msg.layout.dim = dims[:1] if one_dim else dims
+    msg.layout.data_offset = offset
     msg.data = array.array('d', data.tobytes())
-    return msg, data
+    return problem, msg, data, action_size, bool(broken)
 
 
-def is_id(values: np.ndarray) -> bool:
-    return bool(np.all(np.isfinite(values) & (values >= 0) & (values == np.floor(values)) & (values < 2**53)))
+def is_id(value: float) -> bool:
+    return math.isfinite(value) and 0 <= value < 2**53 and value == math.floor(value)
 
 
-@settings(max_examples=400, deadline=None)
-@given(messages(), st.sampled_from([None, 2, 4]), st.sampled_from([None, 3]))
-def test_step_decoding_never_crashes_and_never_accepts_a_broken_row(message, num_envs, num_actions):
-    msg, sent = message
+def below(values, limit: int | None) -> bool:
+    """Every value an integer in [0, limit); any finite value when there is no limit."""
+    return all(math.isfinite(v) and (limit is None or (0 <= v < limit and v == math.floor(v))) for v in values)
+
+
+def step_rules_broken(row: np.ndarray, problem: Problem, action_size: int) -> set[str]:
+    """The documented rules a step row breaks, by the kind the contract reports them under (empty: a good row)."""
+    info = problem.info
+    env, episode, step, reward, terminated, truncated = (float(v) for v in row[:6])
+    action, observation = [float(v) for v in row[6:6 + action_size]], [float(v) for v in row[6 + action_size:]]
+    broken = {f'{name} invalid' for name, value in (('env_index', env), ('episode', episode), ('step', step))
+              if not is_id(value)}
+    if problem.ranges is not None and not any(first <= env < limit for first, limit in problem.ranges):
+        broken.add('env_index out of range')
+    if not math.isfinite(reward):
+        broken.add('reward not finite')
+    broken |= {f'{name} not a flag' for name, value in (('terminated', terminated), ('truncated', truncated))
+               if value not in (0.0, 1.0)}
+    if step == 0:
+        if not all(math.isnan(a) for a in action) or reward != 0 or terminated != 0 or truncated != 0:
+            broken.add('step 0 not a reset')
+    else:
+        broken |= action_space_broken(action, info)
+    if not below(observation, None):
+        broken.add('obs not finite')
+    if info is not None and not below(observation, info.num_states):
+        broken.add('obs outside the space')
+    return broken
+
+
+def action_rules_broken(row: np.ndarray, problem: Problem) -> set[str]:
+    """Rules of an action row; its env index may be any other env node's, that is for the env node to sort out."""
+    broken = {f'{name} invalid' for name, value in zip(('env_index', 'episode', 'step'), row[:3]) if not is_id(value)}
+    return broken | action_space_broken([float(v) for v in row[3:]], problem.info)
+
+
+def action_space_broken(action: list[float], info: EnvInfo | None) -> set[str]:
+    broken = set() if below(action, None) else {'action not finite'}
+    if info is not None and not below(action, info.num_actions):
+        broken.add('action out of range')
+    return broken
+
+
+def assert_faults_match(faults, sent: np.ndarray, broken: list[set[str]]) -> np.ndarray:
+    """Kept rows are exactly the good ones; each kind counted is one its first named row breaks."""
+    good = np.array([not rules for rules in broken], dtype=bool)
+    event('every row good' if good.all() else 'some rows dropped')
+    for kind in faults.counts:
+        event(f'dropped: {kind}')
+    assert faults.ok.tolist() == good.tolist(), broken
+    assert sum(faults.counts.values()) == int((~good).sum())
+    for kind, text in faults.first.items():
+        row = int(re.search(r'row (\d+)', text).group(1))
+        assert kind in broken[row], (kind, text, broken[row])
+    return good
+
+
+@pytest.mark.filterwarnings('error')
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(messages('step'))
+def test_accept_steps_keeps_exactly_the_rows_that_keep_the_rules(case):
+    problem, msg, sent, action_size, layout_broken = case
     try:
-        batch = decode_step(msg, num_envs=num_envs, num_actions=num_actions)
-    except InvalidMessage:
+        batch, faults = accept_steps(msg, problem.info, problem.envs)
+    except InvalidMessage as error:
+        assert layout_broken, error
+        event(f'refused whole: {error.kind}')
         return
-    assert batch.rows.shape == sent.shape and np.array_equal(batch.rows, sent, equal_nan=True)
-    assert is_id(sent[:, :3])
-    assert np.isin(sent[:, 4:6], (0.0, 1.0)).all()
-    assert np.isfinite(sent[:, 3]).all() and np.isfinite(batch.observation).all()
-    first = batch.step == 0
-    assert np.isnan(batch.action[first]).all() and np.isfinite(batch.action[~first]).all()
-    if num_envs is not None:
-        assert (batch.env_index < num_envs).all()
-    if num_actions is not None:
-        assert np.isin(batch.action[~first], np.arange(num_actions)).all()
+    assert not layout_broken
+    good = assert_faults_match(faults, sent, [step_rules_broken(row, problem, action_size) for row in sent])
+    assert np.array_equal(batch.rows, sent[good], equal_nan=True)
+    assert batch.env_index.dtype == np.int64 and batch.terminated.dtype == bool
+    assert np.array_equal(batch.episode, sent[good, 1]) and np.array_equal(batch.truncated, sent[good, 5] == 1)
+    if good.all():
+        assert np.array_equal(decode_step(msg, problem.info, problem.envs).rows, sent, equal_nan=True)
+    else:
+        with pytest.raises(InvalidMessage):
+            decode_step(msg, problem.info, problem.envs)
 
 
-@settings(max_examples=400, deadline=None)
-@given(messages(), st.sampled_from([None, 2]), st.sampled_from([None, 3]))
-def test_action_decoding_never_crashes_and_never_accepts_a_broken_row(message, num_envs, num_actions):
-    msg, sent = message
+@pytest.mark.filterwarnings('error')
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(messages('action'))
+def test_accept_actions_keeps_exactly_the_rows_that_keep_the_rules(case):
+    problem, msg, sent, _, layout_broken = case
     try:
-        batch = decode_action(msg, num_envs=num_envs, num_actions=num_actions)
-    except InvalidMessage:
+        batch, faults = accept_actions(msg, problem.info)
+    except InvalidMessage as error:
+        assert layout_broken, error
+        event(f'refused whole: {error.kind}')
         return
-    assert is_id(sent[:, :3]) and np.isfinite(batch.action).all()
-    assert np.array_equal(np.column_stack([batch.env_index, batch.episode, batch.step]), sent[:, :3])
-    if num_actions is not None:
-        assert np.isin(batch.action, np.arange(num_actions)).all()
+    assert not layout_broken
+    good = assert_faults_match(faults, sent, [action_rules_broken(row, problem) for row in sent])
+    ids = np.column_stack([batch.env_index, batch.episode, batch.step])
+    assert ids.dtype == np.int64 and np.array_equal(ids, sent[good, :3])
+    assert np.array_equal(batch.action, sent[good, 3:])
+    if good.all():
+        assert len(decode_action(msg, problem.info)) == len(sent)
+    else:
+        with pytest.raises(InvalidMessage):
+            decode_action(msg, problem.info)
