@@ -4,22 +4,29 @@
 ``bag record`` and ``bag play`` run the recorder and player nodes with their
 options turned into ROS parameters (anything after ``--ros-args`` is passed
 on). ``bag to-npz`` writes the step topic's columns (the fast path) to an
-.npz file for numpy users.
+.npz file for numpy users; invalid rows are left out with one warning line
+per kind (``--strict``: refused, exit 2).
+
+Errors are one line and exit 2; warnings (a bag cut short, a corrupt chunk,
+skipped rows) are one line each, never a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from msg_bridge.bag import STEP_TOPIC, Reader, read_steps
-from msg_bridge.errors import RlError
+from msg_bridge.errors import BagError, RlError
 
-__all__ = ['main', 'format_info']
+__all__ = ['main', 'format_info', 'warnings_as_lines']
 
 NS = 1_000_000_000
 
@@ -37,11 +44,23 @@ def _stamp(nanoseconds: int) -> str:
     return f'{time.strftime("%b %d %Y %H:%M:%S", time.localtime(seconds))}.{rest:09d} ({seconds}.{rest:09d})'
 
 
+@contextlib.contextmanager
+def warnings_as_lines(prefix: str) -> Iterator[None]:
+    """Within the block, a warning is printed as one line, ``<prefix>warning: <text>``, on stderr."""
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        print(f'{prefix}warning: {message}', file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
 def format_info(path: str | Path) -> str:
-    """What ``ros2 bag info`` prints for a bag."""
+    """What ``ros2 bag info`` prints for a bag (and how many corrupt chunks or records it skipped)."""
     with Reader(path) as reader:
         meta = reader.metadata()
         files = [file.path for file in reader.files]
+        skipped = reader.skipped
     label = 'Files:'
     lines = [f'{label if i == 0 else "":<19}{file.name}' for i, file in enumerate(files)]
     end = meta.starting_time + meta.duration
@@ -61,6 +80,8 @@ def format_info(path: str | Path) -> str:
     if not meta.topics:
         lines.append('Topic information: ')
     lines += [f'{"Service:":<19}0', 'Service information: ']
+    if skipped:
+        lines.append(f'{"Skipped:":<19}{skipped} corrupt chunks or records')
     return '\n'.join(lines)
 
 
@@ -100,14 +121,19 @@ def _play(options: argparse.Namespace, extra: list[str]) -> int:
 
 
 def _to_npz(options: argparse.Namespace) -> int:
-    steps = read_steps(options.bag, topic=options.topic)
-    np.savez_compressed(
-        options.output, rows=steps.rows, log_time=steps.log_time, env_index=steps.env_index,
-        episode=steps.episode, step=steps.step, reward=steps.reward, terminated=steps.terminated,
-        truncated=steps.truncated, action=steps.action, observation=steps.observation,
-        columns=np.array(steps.columns),
-    )
-    print(f'{options.output}: {len(steps)} rows from {steps.message_count} messages of {options.topic}')
+    steps = read_steps(options.bag, topic=options.topic, strict=options.strict)
+    try:
+        np.savez_compressed(
+            options.output, rows=steps.rows, log_time=steps.log_time, env_index=steps.env_index,
+            episode=steps.episode, step=steps.step, reward=steps.reward, terminated=steps.terminated,
+            truncated=steps.truncated, action=steps.action, observation=steps.observation,
+            columns=np.array(steps.columns),
+        )
+    except OSError as error:
+        raise BagError(f'{options.output}: cannot write ({error.strerror or error})') from None
+    left_out = sum(steps.skipped.values())
+    print(f'{options.output}: {len(steps)} rows from {steps.message_count} messages of {options.topic}'
+          + (f' ({left_out} rows or messages left out)' if left_out else ''))
     return 0
 
 
@@ -139,6 +165,8 @@ def _parser() -> argparse.ArgumentParser:
     npz.add_argument('bag')
     npz.add_argument('output')
     npz.add_argument('--topic', default=STEP_TOPIC)
+    npz.add_argument('--strict', action='store_true', help='refuse a bag with an invalid row or message '
+                     '(default: leave those out, with one warning per kind)')
     return parser
 
 
@@ -148,17 +176,22 @@ def main(argv: list[str] | None = None) -> int:
     extra = ['--ros-args', *argv[ros_args + 1:]] if ros_args < len(argv) else ['--ros-args']
     options = _parser().parse_args(argv[:ros_args])
     try:
-        if options.command == 'info':
-            print(format_info(options.bag))
-            return 0
-        if options.command == 'to-npz':
-            return _to_npz(options)
-        if options.command == 'record':
-            return _record(options, extra)
-        return _play(options, extra)
+        with warnings_as_lines(''):
+            return _run(options, extra)
     except RlError as error:
         print(f'error: {error}', file=sys.stderr)
         return 2
+
+
+def _run(options: argparse.Namespace, extra: list[str]) -> int:
+    if options.command == 'info':
+        print(format_info(options.bag))
+        return 0
+    if options.command == 'to-npz':
+        return _to_npz(options)
+    if options.command == 'record':
+        return _record(options, extra)
+    return _play(options, extra)
 
 
 if __name__ == '__main__':

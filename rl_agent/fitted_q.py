@@ -6,7 +6,9 @@ progress bar, validates on the held-out ones, and writes to DIR the policy
 (``policy.npz`` + ``policy.json``, no pickle, served by the learner node with
 ``algorithm:=fitted_q mode:=eval policy_path:=DIR/policy``), ``loss.png``
 (training and held-out loss per iteration) and ``summary.json``; it prints a
-summary table. ``fitted_q evaluate DIR [BAG...]`` estimates the saved
+summary table; invalid step rows are left out with one warning line per kind
+(``--strict`` refuses the bag). ``fitted_q online`` (``rl_agent.fitted_q_online``)
+runs the online loop through the nodes. ``fitted_q evaluate DIR [BAG...]`` estimates the saved
 policy's value offline by FQE on bags, and on the sim env the bags named
 (their ``/rl/env_info``): exactly where the env has a known model, by greedy
 episodes otherwise. No ROS import: bags are read as files.
@@ -25,8 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from msg_bridge import bag
-from msg_bridge.codec import EnvInfo
+from msg_bridge.bag_cli import warnings_as_lines
 from msg_bridge.config import describe
+from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import BagError, ConfigError, PolicyFileError, RlError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.fitted_q import (
@@ -41,7 +44,7 @@ from rl_agent.algorithms.fitted_q import (
 )
 from rl_agent.policy_file import load_arrays, save_arrays
 
-__all__ = ['Dataset', 'load_dataset', 'train', 'evaluate', 'online', 'main']
+__all__ = ['Dataset', 'load_dataset', 'train', 'evaluate', 'main']
 
 POLICY = 'policy'
 
@@ -65,16 +68,19 @@ def _infer_counts(data: Transitions, info: EnvInfo | None) -> tuple[int, int | N
     return num_actions, int(both.max()) + 1 if discrete else None
 
 
-def load_dataset(paths: list[str], topic: str = bag.STEP_TOPIC) -> Dataset:
+def load_dataset(paths: list[str], topic: str = bag.STEP_TOPIC, strict: bool = False) -> Dataset:
     """The transitions of every bag, merged, and the env they name.
 
+    Invalid step rows are left out (one ``BagWarning`` per kind), as ``msg_bridge.bag.read_steps`` does.
+
+    :param strict: refuse a bag with an invalid row instead.
     :raises BagError: an unreadable bag, no step topic, an empty bag, bad
-        values, or bags of different envs or observation sizes.
+        values (with ``strict``), or bags of different envs or observation sizes.
     """
     parts, infos = [], {}
     for path in paths:
-        data = bag.transitions(path, topic)
-        info = bag.env_info(path)
+        data = bag.transitions(path, topic, strict=strict)
+        info = bag.env_info(path, strict=strict)
         check_transitions(data, f'{path} ({topic})', info.num_actions if info else None)
         parts.append((str(path), data))
         if info is not None:
@@ -276,54 +282,6 @@ def evaluate(policy_dir: str | Path, bags: list[str], *, episodes: int = 200, se
     return report
 
 
-def _parameter(value):
-    """A float as ``-p name:=value`` parses back to a float (YAML reads ``1e-06`` as a string)."""
-    return np.format_float_positional(value, trim='0') if isinstance(value, float) else value
-
-
-def online(env: str, num_envs: int, steps: int, config: FittedQConfig, out: str | Path, *, seed: int = 0,
-           timeout: float = 600.0, episodes: int = 200) -> dict:
-    """The notes' online fitted Q through the real nodes, then an offline refit on what was recorded.
-
-    env_sim and the learner (``algorithm:=fitted_q`` in train mode) run as
-    processes over DDS while the recorder writes everything under /rl to
-    ``out/bag``: the learner gathers ``refit_every`` steps with its current
-    epsilon-greedy policy, refits on all it has, and goes on until ``steps``.
-    Then ``train`` fits the recorded bag offline into ``out/offline``.
-    Returns both policies' evaluations on the sim env.
-    """
-    from rl_agent.processes import NodeProcess, local_ros_environment, wait_until
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    environment, bag_path, policy_path = local_ros_environment(), out / 'bag', out / 'online_policy'
-    learner_parameters = {
-        'algorithm': 'fitted_q', 'mode': 'train', 'policy_path': str(policy_path), 'max_steps': steps,
-        'exit_when_done': True, 'log_every': 50,
-        **{name: _parameter(value) for name, value in dataclasses.asdict(config).items()},
-    }
-    recorder = NodeProcess.node('recorder', {'output': str(bag_path)}, environment, out)
-    nodes = [recorder, NodeProcess.node('env_sim', {'env': env, 'num_envs': num_envs, 'seed': seed},
-                                        environment, out)]
-    try:
-        recorder.wait_for('subscribed to /rl/step', timeout=60)
-        recorder.wait_for('subscribed to /rl/env_info', timeout=60)
-        learner = NodeProcess.node('learner', learner_parameters, environment, out)
-        nodes.append(learner)
-        wait_until(lambda: learner.process.poll() is not None, timeout, f'{steps} online fitted-Q steps on {env}')
-        if learner.process.returncode != 0:
-            raise RlError(f'learner exited with {learner.process.returncode}: {learner.output()[-500:]}')
-    finally:
-        for node in reversed(nodes):
-            node.stop()
-    agent, metadata = load_policy(policy_path)
-    info = EnvInfo(**metadata['env'])
-    offline = train(load_dataset([str(bag_path)]), config, out / 'offline', progress=False, episodes=episodes)
-    return {'online': sim_evaluation(agent, info, config.gamma, episodes, seed), 'online_fits': metadata['fits'],
-            'online_steps': metadata['steps'], 'offline': offline['sim'], 'bag': str(bag_path),
-            'transitions': offline['transitions']}
-
-
 def _add_config_options(parser: argparse.ArgumentParser, online_options: bool = False) -> None:
     """One option per FittedQConfig field, with the field's help and allowed values."""
     for field in dataclasses.fields(FittedQConfig):
@@ -346,6 +304,8 @@ def _parser() -> argparse.ArgumentParser:
     train_parser.add_argument('--episodes', type=int, default=200, help='greedy episodes on the sim env '
                               'when it has no known model (default %(default)s)')
     train_parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    train_parser.add_argument('--strict', action='store_true', help='refuse a bag with an invalid step row or '
+                              'message (default: leave those out, with one warning per kind)')
     _add_config_options(train_parser)
     evaluate_parser = commands.add_parser('evaluate', help='evaluate a saved fitted policy')
     evaluate_parser.add_argument('policy', help='the --out directory of a train run (or its policy file)')
@@ -374,12 +334,14 @@ def _run(options: argparse.Namespace) -> None:
         if options.spec:
             dataset = load_spec_dataset(options.bags, options.spec)
         else:
-            dataset = load_dataset(options.bags, options.topic)
+            dataset = load_dataset(options.bags, options.topic, options.strict)
         summary = train(dataset, config, options.out, progress=not options.no_progress,
                         episodes=options.episodes)
         print(f'fitted_q train: {", ".join(dataset.sources)} -> {options.out}')
         print(_table(summary_rows(summary)))
     elif options.command == 'online':
+        from rl_agent.fitted_q_online import online
+
         report = online(options.env, options.num_envs, options.steps, _config(options), options.out,
                         seed=options.seed, episodes=options.episodes)
         print(json.dumps(report, indent=2))
@@ -391,7 +353,8 @@ def _run(options: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> int:
     options = _parser().parse_args(argv)
     try:
-        _run(options)
+        with warnings_as_lines('fitted_q: '):
+            _run(options)
     except RlError as error:
         print(f'fitted_q: error: {error}', file=sys.stderr)
         return 2

@@ -112,13 +112,23 @@ def test_fitted_q_cli_bag_without_step_topic_named(tmp_path, capsys):
     assert f'{other}: no topic /rl/step' in capsys.readouterr().err
 
 
-def test_fitted_q_cli_nan_reward_named(tmp_path, capsys):
+def test_fitted_q_cli_nan_reward_skipped_with_a_warning_and_refused_with_strict(tmp_path, capsys):
     env = make_env('FrozenLake-v1', 2)
     rows = collect_rows(env, lambda observation: np.zeros(len(observation), np.int64), 20, 0)
     rows[7, 3] = np.nan
     path = write_bag(tmp_path / 'nan', rows, 2, 1, None)
-    assert main(['train', str(path), '--out', str(tmp_path / 'fit'), '--no-progress']) == 2
-    assert 'reward in row 7 is nan' in capsys.readouterr().err
+    assert main(['train', str(path), '--out', str(tmp_path / 'fit'), '--no-progress', '--strict']) == 2
+    error = capsys.readouterr().err
+    assert 'reward in row 7 is nan' in error and error.count('\n') == 1
+    assert main(['train', str(path), '--out', str(tmp_path / 'fit'), '--no-progress']) == 0
+    warning = capsys.readouterr().err.splitlines()
+    assert warning == [line for line in warning if line.startswith('fitted_q: warning: skipped 1 row (reward not finite)')]
+    assert len(warning) == 1 and 'reward in row 7 is nan' in warning[0]
+    summary = json.loads((tmp_path / 'fit' / 'summary.json').read_text())
+    steps = {}  # (env, episode) -> the steps of the good rows, counted by hand: moves k -> k + 1 both present
+    for row in np.delete(rows, 7, axis=0):
+        steps.setdefault((row[0], row[1]), set()).add(row[2])
+    assert summary['transitions'] == sum(step + 1 in found for found in steps.values() for step in found)
 
 
 def test_fitted_q_cli_mixed_observation_sizes_named(tmp_path, capsys):
