@@ -64,9 +64,23 @@ def test_nodes_warn_once_per_kind_count_the_rest_and_keep_training(launch, probe
         for msg in bad_steps().values():
             steps.publish(msg)
         infos.publish(String(data='{not json'))
-    probe.spin_until(lambda: env.output().count('dropped an action message') >= 4, 10, 'action warnings')
-    probe.spin_until(lambda: learner.output().count('dropped a step message') >= 4, 10, 'step warnings')
-    probe.spin_until(lambda: 'dropped an env description' in learner.output(), 10, 'env_info warning')
+    # A broken layout drops the message; a bad row drops that row: either way one warning per kind.
+    env_warnings = [
+        'dropped an action message: action message: layout.dim has 1 dimensions',
+        'dropped action rows: action message: action in row 0 is nan',
+        'dropped action rows: action message: action in row 0 is [7.0], expected an integer in [0, 2)',
+        'dropped action rows: action message: env_index is -1.0 in row 0',
+        'ignored action rows answering a step that is not current (stale)',
+    ]
+    learner_warnings = [
+        'dropped a step message: step message: layout.dim has 1 dimensions',
+        'dropped step rows: step message: reward in row 0 is nan',
+        'dropped step rows: step message: obs in row 0 is inf',
+        'dropped step rows: step message: env_index is 99.0 in row 0, outside the announced [0, 4)',
+        'dropped an env description: env_info message: not JSON',
+    ]
+    probe.spin_until(lambda: all(line in env.output() for line in env_warnings), 10, 'action warnings')
+    probe.spin_until(lambda: all(line in learner.output() for line in learner_warnings), 10, 'step warnings')
     before = int(learner.wait_for(r'episodes=(\d+)', timeout=5).group(1))
     learner.wait_for(rf'episodes=(?!{before}\b)\d+', timeout=30)  # still training after all that
     for node in (learner, env):
@@ -74,15 +88,30 @@ def test_nodes_warn_once_per_kind_count_the_rest_and_keep_training(launch, probe
         assert node.process.returncode == 0
 
     env_log, learner_log = env.output(), learner.output()
-    assert env_log.count('dropped an action message') == 4  # layout, nan, range, env index: once each
-    for kind in ('layout.dim', 'action not finite', 'action out of range', 'env_index invalid', 'stale'):
-        assert f'{REPEATS} {kind} on /rl/action' in env_log, kind
-    assert env_log.count('(stale)') == 1
-    assert learner_log.count('dropped a step message') == 4
-    assert learner_log.count('dropped an env description') == 1
-    for kind in ('layout.dim', 'reward not finite', 'obs not finite', 'env_index invalid'):
-        assert f'{REPEATS} {kind} on /rl/step' in learner_log, kind
+    for line in env_warnings:
+        assert env_log.count(line) == 1, line
+    for line in learner_warnings:
+        assert learner_log.count(line) == 1, line
+    # A resent step answered again is a duplicate, which real traffic may cause; nothing else was dropped.
+    assert dropped(env_log) - {'duplicate'} == {
+        f'{REPEATS} {kind} on /rl/action'
+        for kind in ('layout.dim', 'action not finite', 'action out of range', 'env_index invalid', 'stale')
+    }
+    # The env description is latched with depth 1: a reader may keep only the last of a quick burst.
+    learner_dropped = dropped(learner_log)
+    infos = [entry for entry in learner_dropped if entry.endswith(' on /rl/env_info')]
+    assert len(infos) == 1 and re.fullmatch(rf'[1-{REPEATS}] env_info invalid on /rl/env_info', infos[0]), infos
+    assert learner_dropped - set(infos) == {
+        f'{REPEATS} {kind} on /rl/step'
+        for kind in ('layout.dim', 'reward not finite', 'obs not finite', 'env_index out of range')
+    }
     assert 'Traceback' not in env_log + learner_log
+
+
+def dropped(log: str) -> set[str]:
+    """The ``<count> <kind> on <topic>`` entries of the summary a node logs when it stops, duplicates as one."""
+    summary = re.search(r'dropped: (.*)$', log, re.MULTILINE).group(1).split(', ')
+    return {'duplicate' if ' duplicate on ' in entry else entry for entry in summary}
 
 
 def test_a_second_learner_answering_the_same_steps_is_warned_once_and_ignored(launch, tmp_path):
