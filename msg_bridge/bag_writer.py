@@ -23,7 +23,7 @@ from pathlib import Path
 
 import yaml
 from mcap.data_stream import RecordBuilder
-from mcap.records import DataEnd, Footer
+from mcap.records import Channel, DataEnd, Footer, Schema
 from mcap.writer import MCAP0_MAGIC, CompressionType
 from mcap.writer import Writer as McapWriter
 
@@ -49,9 +49,15 @@ def _copy(metadata: BagMetadata) -> BagMetadata:
                                files=[dataclasses.replace(f) for f in metadata.files])
 
 
-def _end_of_file() -> bytes:
-    """DataEnd and a Footer without a summary: a reader then scans the records before it."""
+def _end_of_file(records: list[Schema | Channel]) -> bytes:
+    """The schemas and channels again, DataEnd and a Footer without a summary (readers scan the data section).
+
+    The channels were written inside chunks; repeated at the top level, a reader
+    that looks for them there (as it does in a summary) finds them too.
+    """
     builder = RecordBuilder()
+    for record in records:
+        record.write(builder)
     DataEnd(data_section_crc=0).write(builder)
     Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
     return builder.end() + MCAP0_MAGIC
@@ -84,6 +90,7 @@ class Writer:
         self._topics: dict[str, TopicInfo] = {}
         self._definitions: dict[str, str] = {}
         self._channels: dict[str, int] = {}
+        self._records: dict[str, tuple[Schema, Channel]] = {}  # per topic, as in the current file
         self._mcap: McapWriter | None = None
         self._stream = None
         self._file: FileInfo | None = None
@@ -148,12 +155,15 @@ class Writer:
         self._committed = _copy(self.metadata)
 
     def _register(self, topic: TopicInfo) -> None:
-        schema = self._mcap.register_schema(topic.type, 'ros2msg', self._definitions[topic.name].encode())
+        definition = self._definitions[topic.name].encode()
+        schema = self._mcap.register_schema(topic.type, 'ros2msg', definition)
         qos = yaml.safe_dump(topic.offered_qos_profiles, sort_keys=False, default_flow_style=False)
         channel_metadata = {'offered_qos_profiles': qos, 'topic_type_hash': topic.type_description_hash}
-        self._channels[topic.name] = self._mcap.register_channel(
-            topic.name, topic.serialization_format, schema, channel_metadata
-        )
+        channel = self._mcap.register_channel(topic.name, topic.serialization_format, schema, channel_metadata)
+        self._channels[topic.name] = channel
+        self._records[topic.name] = (Schema(schema, definition, 'ros2msg', topic.type),
+                                     Channel(channel, topic.name, topic.serialization_format, channel_metadata,
+                                             schema))
 
     def add_topic(self, name: str, type_name: str, qos_profiles: list[dict] | None = None,
                   definition: str | None = None) -> None:
@@ -298,4 +308,5 @@ class Writer:
         with open(path, 'r+b') as stream:
             stream.truncate(self._committed_offset)
             stream.seek(self._committed_offset)
-            stream.write(_end_of_file())
+            committed = [topic.name for topic in self._committed.topics if topic.name in self._records]
+            stream.write(_end_of_file([record for name in committed for record in self._records[name]]))

@@ -175,7 +175,8 @@ class RecorderNode(Node):
                             f'recorded, but not used: env_info of {info.env!r} while recording {self.info.env!r}')
             return
         self.info = self.info or info
-        self.envs.add(info)
+        if self.envs.add(info):
+            self.get_logger().info(f'counting gaps of step rows in envs {self.envs} of {info.env!r}')
 
     def flush(self) -> None:
         if self.writer.state != 'open':
