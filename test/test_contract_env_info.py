@@ -20,11 +20,13 @@ from msg_bridge.contract import (
     MAX_EXACT_ID,
     STEP_COLUMNS,
     EnvInfo,
+    EnvRanges,
     action_columns_label,
     check_layout,
     parse_columns_label,
     step_columns_label,
 )
+from msg_bridge.contract.env_info import MAX_ENV_INFO_CHARS, MAX_ENV_NODES, MAX_OPTIONS_DEPTH
 from msg_bridge.errors import InvalidMessage
 
 TABULAR = EnvInfo(env='FrozenLake-v1', num_envs=6, observation_size=1, first_env_index=10, num_actions=4,
@@ -55,7 +57,8 @@ def test_env_info_round_trips_through_json():
 @pytest.mark.parametrize('text,shown', [
     ('[]', 'expected a JSON object, got list'), ('1', 'got int'), ('"env"', 'got str'), ('null', 'got NoneType'),
     ('{not json', 'not JSON'), ('', 'not JSON'), ('{"env": "x"} trailing', 'not JSON'),
-    ('[' * 100_000, 'not JSON'), ('{"a": ' * 100_000, 'not JSON'),
+    ('[' * 60_000, 'not JSON'), ('{"a": ' * 10_000, 'not JSON'), ('{"num_envs": ' + '9' * 5000 + '}', 'not JSON'),
+    (' ' * (MAX_ENV_INFO_CHARS + 1), f'{MAX_ENV_INFO_CHARS + 1} characters, at most {MAX_ENV_INFO_CHARS} expected'),
 ])
 def test_env_info_from_json_refuses_what_is_not_one_object(text, shown):
     start = time.monotonic()
@@ -110,22 +113,30 @@ def test_env_info_from_json_takes_the_largest_sizes_it_allows():
     assert EnvInfo.from_json(with_values(observation_size=0, seed=-(2**63))).observation_size == 0
 
 
-@pytest.mark.xfail(strict=True, reason='contract bug: options nested ~500 deep pass from_json; to_json then '
-                                       'raises RecursionError (dataclasses.asdict recurses deeper than json)')
-def test_env_info_from_json_refuses_options_it_cannot_write_back():
-    text = with_values(options={'map': json.loads('[' * 500 + ']' * 500)})
-    try:
-        info = EnvInfo.from_json(text)
-    except InvalidMessage:
-        return
+def nested(depth: int) -> str:
+    """Options nested ``depth`` deep (the options mapping itself is the first level)."""
+    return with_values()[:-1] + ', "options": ' + '{"m": ' * (depth - 1) + '{}' + '}' * (depth - 1) + '}'
+
+
+def test_env_info_takes_options_as_deep_as_it_allows_and_writes_them_back():
+    info = EnvInfo.from_json(nested(MAX_OPTIONS_DEPTH))
     assert EnvInfo.from_json(info.to_json()) == info
 
 
-@pytest.mark.xfail(strict=True, reason='contract bug: json.loads raises a plain ValueError for an integer of '
-                                       'more than 4300 digits (sys.int_info.str_digits_check_threshold); '
-                                       'from_json lets it through instead of an InvalidMessage')
-def test_env_info_from_json_refuses_an_integer_too_long_to_parse():
-    refused(with_values(num_envs=0).replace('0', '9' * 5000))
+RECURSION_BUG = pytest.mark.xfail(strict=True, raises=RecursionError, reason=(
+    'contract bug: env_info._depth recurses two frames per level (itself and a generator), and the message '
+    'formats str(options), so options nested a few hundred deep (a text of 4 KB) raise RecursionError out of '
+    'from_json instead of InvalidMessage'))
+
+
+@pytest.mark.parametrize('depth', [MAX_OPTIONS_DEPTH + 1, 100, 200, pytest.param(500, marks=RECURSION_BUG),
+                                   pytest.param(800, marks=RECURSION_BUG), 5000])
+def test_env_info_refuses_options_nested_deeper_than_it_allows(depth):
+    text = nested(depth)
+    assert len(text) < MAX_ENV_INFO_CHARS
+    shown = refused(text)
+    assert f'nested at most {MAX_OPTIONS_DEPTH} deep' in shown or 'not JSON' in shown
+    assert len(shown) < 600
 
 
 def test_column_labels_parse_back_to_their_sizes():
@@ -184,3 +195,13 @@ def test_check_layout_refuses_other_sizes_naming_both(action_size, observation_s
         check_layout(action_size, observation_size, TABULAR, 'step message')
     assert raised.value.kind == 'layout differs from env_info'
     assert str(raised.value).startswith(f'step message: {shown}')
+
+
+def test_env_ranges_take_a_bounded_number_of_env_nodes():
+    envs = EnvRanges()
+    for first in range(MAX_ENV_NODES):
+        assert envs.add(EnvInfo(env='x', num_envs=1, observation_size=1, first_env_index=first))
+    assert not envs.add(EnvInfo(env='x', num_envs=1, observation_size=1, first_env_index=0))  # known: no new one
+    with pytest.raises(InvalidMessage, match=f'past the {MAX_ENV_NODES} env nodes accepted') as raised:
+        envs.add(EnvInfo(env='x', num_envs=2, observation_size=1, first_env_index=0))
+    assert raised.value.kind == 'too many env nodes' and len(envs.ranges) == MAX_ENV_NODES
