@@ -200,19 +200,18 @@ def _array(path: Path, archive: zipfile.ZipFile, member: zipfile.ZipInfo, dtype:
 
 
 def _check_values(path: Path, columns: dict[str, np.ndarray]) -> None:
-    """Floats finite, ids integral and below 2**53, priorities positive: what no env or store makes otherwise."""
-    checks = [(name, ~np.isfinite(columns[name]), 'finite numbers')
-              for name in ('observation', 'action', 'reward', 'next_observation')]
-    checks += [(name, (columns[name] < 0) | (columns[name] >= MAX_EXACT_ID), 'integers in [0, 2**53)')
+    """Floats finite, ids integral and below 2**53, flags 0 or 1, priorities positive: what no store writes else."""
+    checks = [(name, ~np.isfinite(columns[name]), 'finite') for name in ('observation', 'action', 'reward',
+                                                                          'next_observation')]
+    checks += [(name, (columns[name] < 0) | (columns[name] >= MAX_EXACT_ID), 'an integer in [0, 2**53)')
                for name in ('env_index', 'episode')]
-    checks += [(name, columns[name].view(np.uint8) > 1, 'flags (0 or 1)') for name in ('terminated', 'truncated')]
+    checks += [(name, columns[name].view(np.uint8) > 1, 'a flag (0 or 1)') for name in ('terminated', 'truncated')]
     if PRIORITY in columns:
-        checks.append((PRIORITY, ~(np.isfinite(columns[PRIORITY]) & (columns[PRIORITY] > 0)),
-                       'positive finite numbers'))
+        checks.append((PRIORITY, ~(np.isfinite(columns[PRIORITY]) & (columns[PRIORITY] > 0)), 'positive and finite'))
     for name, bad, expected in checks:
         bad = bad if bad.ndim == 1 else bad.any(axis=1)
         if bad.any():
             row = int(np.argmax(bad))
             value = columns[name][row].view(np.uint8) if columns[name].dtype == _BOOL else columns[name][row]
-            raise PolicyFileError(f'{path}: {name} is not {expected} in {int(bad.sum())} rows '
-                                  f'(row {row}: {value.tolist()!r})')
+            raise PolicyFileError(f'{path}: {name} in {int(bad.sum())} of {len(bad)} rows is not {expected} '
+                                  f'(first in row {row}: {value.tolist()!r})')

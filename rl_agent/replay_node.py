@@ -181,8 +181,11 @@ class ReplayNode(Node):
             self.get_logger().error(f'{error}: steps ignored, the file is left as it is')
             self.refused = True
             return
-        left_out = sum(faults.counts.values())
-        self.drops.faults(str(self.path), faults, f'left out {left_out} of {len(faults.ok)} rows of {self.path}')
+        if faults:
+            kinds = ', '.join(f'{count} {kind}' for kind, count in faults.counts.items())
+            first = next(iter(faults.first.values()))
+            self.get_logger().warning(f'left out {sum(faults.counts.values())} of {len(faults.ok)} rows of '
+                                      f'{self.path} outside the env ({kinds}); first: {first}')
         self.saved_adds = self.store.adds
         self.get_logger().info(f'loaded {len(self.store)} transitions from {self.path}')
 
