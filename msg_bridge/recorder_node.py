@@ -24,7 +24,6 @@ so a launch file or supervisor sees that recording stopped.
 
 from __future__ import annotations
 
-import importlib
 from functools import partial
 
 from rclpy.node import Node
@@ -39,6 +38,7 @@ from msg_bridge.codec import accept_steps, decode_env_info
 from msg_bridge.contract import EnvInfo, EnvRanges
 from msg_bridge.drops import DropCounter
 from msg_bridge.errors import BagError, ConfigError, InvalidMessage
+from msg_bridge.message_types import message_class
 from msg_bridge.node_main import run_node
 from msg_bridge.outputs import check_writable
 from msg_bridge.params import declare_config
@@ -62,15 +62,6 @@ def qos_dict(profile: QoSProfile) -> dict:
         'liveliness_lease_duration': _duration(profile.liveliness_lease_duration),
         'avoid_ros_namespace_conventions': profile.avoid_ros_namespace_conventions,
     }
-
-
-def message_class(type_name: str):
-    """The Python class of ``pkg/msg/Type``, or None when that interface package is not installed."""
-    package, _, name = type_name.partition('/msg/')
-    try:
-        return getattr(importlib.import_module(f'{package}.msg'), name)
-    except (ImportError, AttributeError):
-        return None
 
 
 class RecorderNode(Node):
@@ -104,6 +95,8 @@ class RecorderNode(Node):
         self.get_logger().info(f'{state} to {self.writer.path} (topics {config.topics!r}, regex {config.regex!r})')
 
     def discover(self) -> None:
+        if self.writer.state != 'open':
+            return
         for topic, types in self.get_topic_names_and_types():
             if topic in self.subscriptions_by_topic or not self.wanted(topic):
                 continue
@@ -112,10 +105,11 @@ class RecorderNode(Node):
                 self.subscribe(topic, types[0], [info.qos_profile for info in publishers])
 
     def subscribe(self, topic: str, type_name: str, offered: list[QoSProfile]) -> None:
-        cls = message_class(type_name)
-        if cls is None:
+        try:
+            cls = message_class(type_name)  # a type name from the graph is input: only interface packages load
+        except InvalidMessage as error:
             self.subscriptions_by_topic[topic] = None
-            self.get_logger().warning(f'not recording {topic}: type {type_name} is not installed')
+            self.get_logger().warning(f'not recording {topic}: {error}')
             return
         reliable = all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
         latched = all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered)
@@ -124,7 +118,15 @@ class RecorderNode(Node):
             reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
         )
-        self.writer.add_topic(topic, type_name, [qos_dict(p) for p in offered])
+        try:
+            self.writer.add_topic(topic, type_name, [qos_dict(p) for p in offered])
+        except BagError as error:
+            self.subscriptions_by_topic[topic] = None
+            if self.writer.state == 'failed':
+                self.stop(error)
+            else:  # a .msg definition not installed, or a topic seen before with another type
+                self.get_logger().warning(f'not recording {topic}: {error}')
+            return
         self.subscriptions_by_topic[topic] = self.create_subscription(
             cls, topic, partial(self.on_message, topic), qos, raw=True
         )

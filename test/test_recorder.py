@@ -62,6 +62,27 @@ def test_recorder_step_gaps_count_lost_rows_not_repeats():
     assert gaps.dropped == 4
 
 
+def test_recorder_step_gaps_key_envs_by_index_not_by_value():
+    gaps = StepGaps()
+    row = lambda env, episode, step: [env, episode, step, 0, 0, 0, 0, 0]  # noqa: E731
+    huge = 2.0**52  # the old per-env array had one row per index value: petabytes for this one
+    assert gaps.add(np.array([row(huge, 5, 0), row(3, 5, 0)])) == 0
+    assert gaps.add(np.array([row(3, 5, 1), row(huge, 5, 3)])) == 2
+    assert gaps.last.shape == (2, 2) and gaps.dropped == 2
+    # an env node restarted: its episode ids jump by its start time in microseconds; one loss, not 10**15
+    assert gaps.add(np.array([row(3, 1_700_000_000_000_000, 2)])) == 3
+
+
+def test_recorder_step_gaps_follow_at_most_max_envs():
+    gaps = StepGaps(max_envs=4)
+    rows = np.zeros((10, 8))
+    rows[:, 0] = np.arange(10) * 2.0**40
+    assert gaps.add(rows) == 0  # one message may take the table past the limit, by its own rows only
+    rows[:, 2] = 2  # every env one step skipped
+    assert gaps.add(np.vstack([rows, rows[:1] + [[1, 0, 0, 0, 0, 0, 0, 0]]])) == 10
+    assert len(gaps.slots) == 10 and gaps.untracked == 1
+
+
 @pytest.mark.slow
 def test_recorder_records_a_training_run_without_drops_and_closes_on_sigterm(launch, tmp_path):
     path = tmp_path / 'run'
