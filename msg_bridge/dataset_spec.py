@@ -39,7 +39,7 @@ import numpy as np
 from msg_bridge import spec_limits as limits
 from msg_bridge.bag_mcap import gather
 from msg_bridge.errors import BagError, ConfigError
-from msg_bridge.spec_types import NUMERIC, STRINGS, FieldType, message_types
+from msg_bridge.spec_types import FLOATS, NUMERIC, STRINGS, FieldType, live_types, message_types
 from msg_bridge.spec_types import short_name as _short
 from msg_bridge.transitions import Transitions
 
@@ -53,7 +53,10 @@ __all__ = [
     'message_types',
     'resolve',
     'extract',
+    'live_widths',
+    'live_columns',
     'live_observation',
+    'check_command',
     'fill_command',
     'transitions',
 ]
@@ -145,7 +148,7 @@ def resolve(path: FieldPath, types: dict[str, tuple[str, dict]], where: str) -> 
                 raise BagError(f'{where}: {path}: {kind.base}[] needs an index [i] before a field of its elements; '
                                'a whole array or a slice ends a path')
         current = definitions.get(kind.base)
-        if current is None and kind.base not in NUMERIC and kind.base not in STRINGS:
+        if current is None and '/' in kind.base:
             raise BagError(f'{where}: {path}: the bag\'s schema does not define {kind.base}')
     if kind is None or kind.base not in NUMERIC:
         what = kind.base if kind is not None else type_name
@@ -194,17 +197,63 @@ def _getter(path: FieldPath) -> Callable[[Any], Any]:
     return get
 
 
+def live_widths(spec: Spec, topic: str, cls: type) -> dict[str, int]:
+    """Check the spec's observed paths on ``topic`` against a live message class; how many numbers each gives.
+
+    :raises BagError: naming the spec key and path when the class does not declare a field of it.
+    """
+    types = {topic: _live_types(cls, topic)}
+    return {name: resolve(spec.paths[name], types, f'{spec.source}: {_where(spec, name)}')
+            for name in spec.observed_names() if spec.paths[name].topic == topic}
+
+
+def live_columns(spec: Spec, topic: str, message: Any, widths: dict[str, int], stamp: int = 0) -> dict:
+    """The numbers of the paths ``live_widths`` checked, from one live message of ``topic``: (1,) or (1, W).
+
+    :raises BagError: when the message is too short for a path's index or slice.
+    """
+    columns = {}
+    for name, width in widths.items():
+        path = spec.paths[name]
+        value = np.asarray(_numbers(_getter(path), message, width, path, stamp), dtype=np.float64)
+        columns[name] = value.reshape(1, -1)[:, 0] if width == 1 else value.reshape(1, -1)
+    return columns
+
+
 def live_observation(spec: Spec, messages: dict[str, Any]) -> np.ndarray:
     """The (1, D) observation of the latest message of each topic (live rclpy messages, same paths).
 
-    :raises BagError: when a message is too short for a path's index or slice.
+    :raises BagError: a path a message's class does not declare, or a message too short for an index or slice.
     """
     columns = {}
-    for name in spec.observed_names():
-        path = spec.paths[name]
-        value = np.asarray(_numbers(_getter(path), messages[path.topic], None, path, 0), dtype=np.float64)
-        columns[name] = value.reshape(1, -1)[:, 0] if value.size == 1 else value.reshape(1, -1)
+    for topic, message in messages.items():
+        columns.update(live_columns(spec, topic, message, live_widths(spec, topic, type(message))))
     return spec.observe(columns)
+
+
+def check_command(spec: Spec, cls: type) -> None:
+    """The action field and the ``fixed`` fields must be plain float fields the live command class declares.
+
+    :raises BagError: naming the spec key and the field that is not one.
+    """
+    type_name, definitions = _live_types(cls, spec.action.topic)
+    keys = {'action.field': '.'.join(map(str, spec.action.steps)), **{f'action.fixed.{k}': k for k in spec.fixed}}
+    for where, text in keys.items():
+        kind, current = None, definitions[_short(type_name)]
+        for name in text.split('.'):
+            kind = (current or {}).get(name)
+            if kind is None or kind.array:
+                raise BagError(f'{spec.source}: {where}: {type_name} has no plain field {text}')
+            current = definitions.get(kind.base)
+        if kind.base not in FLOATS:
+            raise BagError(f'{spec.source}: {where}: {text} of {type_name} is {kind.base}, not a float field')
+
+
+def _live_types(cls: type, topic: str) -> tuple[str, dict]:
+    try:
+        return live_types(cls)
+    except LookupError as error:
+        raise BagError(f'{topic}: {error}') from None
 
 
 def fill_command(spec: Spec, message: Any, value: float) -> Any:
@@ -236,6 +285,8 @@ _BINARY = {ast.Add: np.add, ast.Sub: np.subtract, ast.Mult: np.multiply, ast.Div
 _COMPARE = {ast.Lt: np.less, ast.LtE: np.less_equal, ast.Gt: np.greater, ast.GtE: np.greater_equal,
             ast.Eq: np.equal, ast.NotEq: np.not_equal}
 _UNARY = {ast.USub: np.negative, ast.UAdd: np.positive}
+_ARITY = {'atan2': 2, 'hypot': 2, 'min': 2, 'max': 2, 'clip': 3, 'where': 3}
+"""Arguments of the functions that take more than one."""
 
 
 @dataclass(frozen=True)
@@ -258,21 +309,25 @@ class Expression:
         except (RecursionError, MemoryError):
             raise ConfigError(f'{where}: expression {text[:80]!r}... is nested too deeply') from None
         names: set[str] = set()
+        called = {id(node.func) for node in ast.walk(tree) if isinstance(node, ast.Call)}
         for node in ast.walk(tree):
-            _check_node(node, text, where, names)
+            _check_node(node, text, where, names, called)
         return cls(str(text), tree, frozenset(names))
 
     def __call__(self, values: dict[str, np.ndarray]) -> np.ndarray:
         return np.asarray(_evaluate(self.tree, values), dtype=np.float64)
 
 
-def _check_node(node: ast.AST, text: str, where: str, names: set[str]) -> None:
+def _check_node(node: ast.AST, text: str, where: str, names: set[str], called: set[int]) -> None:
     if isinstance(node, ast.Call):
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS or node.keywords:
-            called = node.func.id if isinstance(node.func, ast.Name) else ast.unparse(node.func)
-            raise ConfigError(f'{where}: expression {text!r} calls {called!r}; allowed: {", ".join(FUNCTIONS)}')
+            name = node.func.id if isinstance(node.func, ast.Name) else ast.unparse(node.func)
+            raise ConfigError(f'{where}: expression {text!r} calls {name!r}; allowed: {", ".join(FUNCTIONS)}')
+        if len(node.args) != _ARITY.get(node.func.id, 1):
+            raise ConfigError(f'{where}: expression {text!r}: {node.func.id} takes '
+                              f'{_ARITY.get(node.func.id, 1)} arguments, got {len(node.args)}')
     elif isinstance(node, ast.Name):
-        if node.id not in FUNCTIONS:
+        if id(node) not in called:  # a function's name is no column; used as a value, it is an unknown name
             names.add(node.id)
     elif isinstance(node, ast.Constant):
         if not isinstance(node.value, int | float) or isinstance(node.value, bool):

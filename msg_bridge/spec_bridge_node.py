@@ -20,10 +20,18 @@ It publishes an EnvInfo (``env: spec:<file>``, discrete actions = the bins)
 on ``/rl/env_info``. Live reward and episode ends are the robot's business
 here: rows carry reward 0 and one long episode, which is all a serving
 (eval) learner or a behaviour policy needs.
+
+What the robot's topics carry is checked as a bag's messages are: a topic is
+subscribed only with a type whose declared fields hold every spec path (a type
+name from the graph is never imported unless it is an installed interface),
+and a message too short for a path's index, or whose numbers are not finite,
+is dropped and counted by kind; the latest good message of each topic is
+held. A step row is checked against the contract before it is published.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 
@@ -33,12 +41,13 @@ from std_msgs.msg import Float64MultiArray, String
 
 from msg_bridge.codec import EnvInfo, StepBatch, accept_actions, encode_env_info, encode_step
 from msg_bridge.config import option, validate
-from msg_bridge.dataset_spec import fill_command, live_observation, load_spec
+from msg_bridge.contract import step_faults
+from msg_bridge.dataset_spec import check_command, fill_command, live_columns, live_widths, load_spec
 from msg_bridge.drops import DropCounter
-from msg_bridge.errors import ConfigError, InvalidMessage
+from msg_bridge.errors import BagError, ConfigError, InvalidMessage
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
-from msg_bridge.recorder_node import message_class
+from msg_bridge.spec_types import installed_message_class
 from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
 
 __all__ = ['SpecBridgeConfig', 'SpecBridgeNode', 'main']
@@ -69,8 +78,9 @@ class SpecBridgeNode(Node):
         observed = [self.spec.paths[name].topic for name in self.spec.observed_names()]
         self.trigger = self.config.trigger or observed[0]
         self.needed = set(observed) | {self.trigger}
-        self.latest: dict[str, object] = {}
-        self.subscribed: set[str] = set()
+        self.widths: dict[str, dict[str, int]] = {}  # per subscribed topic: the numbers each spec path gives
+        self.held: dict[str, dict[str, np.ndarray]] = {}  # per topic: the numbers of its latest good message
+        self.refused: set[tuple[str, str]] = set()  # (topic, type) pairs that do not fit the spec
         self.command_class = None
         self.command_publisher = None
         self.step = 0
@@ -87,38 +97,80 @@ class SpecBridgeNode(Node):
 
     def discover(self) -> None:
         for topic, types in self.get_topic_names_and_types():
-            if topic in self.needed and topic not in self.subscribed:
-                self.subscribe(topic, types[0])
-            elif topic == self.spec.action.topic and self.command_publisher is None:
-                self.command_class = message_class(types[0])
-                self.command_publisher = self.create_publisher(self.command_class, topic, stream_qos())
-        if self.command_publisher is not None and self.subscribed == self.needed:
+            if topic in self.needed and topic not in self.widths:
+                self.subscribe(topic, types)
+            if topic == self.spec.action.topic and self.command_publisher is None:
+                self.advertise(topic, types)
+        if self.command_publisher is not None and set(self.widths) == self.needed:
             self.discovery.cancel()
             self.get_logger().info(f'connected: a step per message of {self.trigger}')
 
-    def subscribe(self, topic: str, type_name: str) -> None:
-        cls = message_class(type_name)
-        if cls is None:
-            raise ConfigError(f'topic {topic}: type {type_name} is not installed')
-        self.create_subscription(cls, topic, partial(self.on_message, topic), stream_qos())
-        self.subscribed.add(topic)
+    def fitting(self, topic: str, types: list[str], check: Callable[[type], object]) -> tuple[type, object] | None:
+        """The first advertised type of a topic that is an installed interface the spec fits, and what check gave.
+
+        A type that does not fit is warned about and counted once (kind ``type``), not imported again.
+        """
+        for type_name in types:
+            if (topic, type_name) in self.refused:
+                continue
+            cls = installed_message_class(type_name)
+            try:
+                if cls is None:
+                    raise BagError(f'{type_name} is not an installed message interface')
+                return cls, check(cls)
+            except BagError as error:
+                self.refused.add((topic, type_name))
+                self.drops.drop(topic, 'type', f'not bridging {topic} as {type_name}: {error}')
+        return None
+
+    def subscribe(self, topic: str, types: list[str]) -> None:
+        found = self.fitting(topic, types, partial(live_widths, self.spec, topic))
+        if found is not None:
+            cls, self.widths[topic] = found
+            self.create_subscription(cls, topic, partial(self.on_message, topic), stream_qos())
+
+    def advertise(self, topic: str, types: list[str]) -> None:
+        found = self.fitting(topic, types, partial(check_command, self.spec))
+        if found is not None:
+            self.command_class = found[0]
+            self.command_publisher = self.create_publisher(self.command_class, topic, stream_qos())
 
     def on_message(self, topic: str, msg) -> None:
-        self.latest[topic] = msg
-        if topic != self.trigger or self.command_publisher is None or len(self.latest) < len(self.needed):
+        try:
+            columns = live_columns(self.spec, topic, msg, self.widths[topic], self.get_clock().now().nanoseconds)
+        except BagError as error:
+            self.drops.drop(topic, 'shape', f'dropped a message on {topic}: {error}')
             return
-        observation = live_observation(self.spec, self.latest)
+        bad = [name for name, values in columns.items() if not np.isfinite(values).all()]
+        if bad:
+            self.drops.drop(topic, 'not finite', f'dropped a message on {topic}: {self.spec.paths[bad[0]]} is '
+                                                 f'{columns[bad[0]].tolist()}, expected finite numbers')
+            return
+        self.held[topic] = columns
+        if topic == self.trigger and self.command_publisher is not None and len(self.held) == len(self.needed):
+            self.offer()
+
+    def offer(self) -> None:
+        """Publish the step the held messages make, if it passes the contract (an expression may give NaN)."""
+        with np.errstate(all='ignore'):
+            observation = self.spec.observe({name: values for held in self.held.values()
+                                             for name, values in held.items()})
         if self.info is None:
             self.info = EnvInfo(env=f'spec:{self.config.spec}', num_envs=1, observation_size=observation.shape[1],
                                 num_actions=self.spec.num_actions, options={'spec': self.config.spec})
             self.info_publisher.publish(encode_env_info(self.info))
         if np.isnan(self.last_action):
             self.step = 0  # no answer yet: offer the first step again, with what the robot sees now
-        self.step_publisher.publish(encode_step(StepBatch(
+        batch = StepBatch(
             env_index=np.zeros(1, np.int64), episode=np.zeros(1, np.int64), step=np.array([self.step]),
             reward=np.zeros(1), terminated=np.zeros(1, bool), truncated=np.zeros(1, bool),
             action=np.array([[self.last_action]]), observation=observation,
-        )))
+        )
+        faults = step_faults(batch.to_rows(), 1, self.info, what=f'step from {self.trigger}')
+        if faults:
+            self.drops.faults(self.trigger, faults, 'did not bridge a step')
+            return
+        self.step_publisher.publish(encode_step(batch))
         self.step += 1
 
     def on_action(self, msg: Float64MultiArray) -> None:

@@ -20,7 +20,7 @@ from msg_bridge.errors import ConfigError
 
 __all__ = [
     'MAX_SPEC_BYTES', 'MAX_EXPRESSION', 'MAX_WIDTH', 'MAX_BINS', 'MAX_ROWS', 'ROWS_PER_MESSAGE', 'MAX_CELLS',
-    'MIN_PERIOD', 'load_yaml', 'check_name', 'check_width', 'check_sample_rows',
+    'MIN_PERIOD', 'MAX_DEPTH', 'load_yaml', 'check_name', 'check_width', 'check_sample_rows',
 ]
 
 MAX_SPEC_BYTES = 1 << 20
@@ -39,23 +39,35 @@ MAX_CELLS = 100_000_000
 """Most numbers (rows times numbers per sample) the samples of one bag may hold: 800 MB of float64."""
 MIN_PERIOD = 1e-9
 """Bags stamp messages in nanoseconds; a shorter period cannot be sampled."""
+MAX_DEPTH = 32
+"""Deepest nesting of YAML mappings and lists a spec may have (it needs four)."""
 
 
-class _NoAliasLoader(yaml.SafeLoader):
-    """PyYAML's safe loader that refuses anchors and aliases, so a document is as big as its text."""
+_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+"""libyaml's safe loader where PyYAML has it: a 1 MiB document loads in milliseconds, not seconds."""
 
-    def compose_node(self, parent, index):
-        event = self.peek_event()
+
+def _check_events(text: str) -> None:
+    """Refuse anchors, aliases and deep nesting in one pass over the parser's events, before anything is built.
+
+    :raises yaml.YAMLError: naming what was found and where.
+    """
+    depth = 0
+    for event in yaml.parse(text, Loader=_LOADER):
         if isinstance(event, yaml.AliasEvent) or getattr(event, 'anchor', None) is not None:
             raise yaml.composer.ComposerError(None, None, 'anchors and aliases (&, *) are not allowed',
                                               event.start_mark)
-        return super().compose_node(parent, index)
+        depth += isinstance(event, yaml.CollectionStartEvent) - isinstance(event, yaml.CollectionEndEvent)
+        if depth > MAX_DEPTH:
+            raise yaml.composer.ComposerError(None, None, f'nested more than {MAX_DEPTH} levels deep',
+                                              event.start_mark)
 
 
 def load_yaml(path: str | Path, what: str = 'spec') -> Any:
     """Read a small YAML document with at most ``MAX_SPEC_BYTES`` bytes, refusing anchors and aliases.
 
-    :raises ConfigError: naming the file, for a missing or oversized file, bad YAML, an alias or an anchor.
+    :raises ConfigError: naming the file, for a missing or oversized file, bad YAML, an alias, an anchor
+        or nesting deeper than ``MAX_DEPTH``.
     """
     try:
         with open(path, 'rb') as stream:
@@ -65,13 +77,13 @@ def load_yaml(path: str | Path, what: str = 'spec') -> Any:
     if len(data) > MAX_SPEC_BYTES:
         raise ConfigError(f'{path}: the {what} is larger than {MAX_SPEC_BYTES} bytes')
     try:
-        return yaml.load(data.decode('utf-8'), Loader=_NoAliasLoader)
+        text = data.decode('utf-8')
+        _check_events(text)
+        return yaml.load(text, Loader=_LOADER)  # safe: no tags that build objects, no aliases left
     except UnicodeDecodeError as error:
         raise ConfigError(f'{path}: not UTF-8 text ({error.reason} at byte {error.start})') from None
     except yaml.YAMLError as error:
         raise ConfigError(f'{path}: not YAML ({" ".join(str(error).split())})') from None
-    except RecursionError:
-        raise ConfigError(f'{path}: the {what} is nested too deeply') from None
 
 
 def check_name(name: str, text: str, where: str) -> None:

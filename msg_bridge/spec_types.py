@@ -37,7 +37,8 @@ FLOATS = frozenset({'float32', 'float64'})
 _DELIMITER = re.compile(r'^={3,}$', re.MULTILINE)
 _BUILTIN_TIME = 'int32 sec\nuint32 nanosec\n'
 _TYPE_NAME = re.compile(r'^([a-z][a-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$')
-_LIVE_PRIMITIVES = {'double': 'float64', 'float': 'float32', 'boolean': 'bool', 'octet': 'byte'}
+_LIVE_PRIMITIVES = {'double': 'float64', 'float': 'float32', 'boolean': 'bool', 'char': 'character'}
+"""rclpy's names of the numeric primitives; its ``char`` is a one-letter str and ``octet`` a bytes, not numbers."""
 _LIVE_SEQUENCE = re.compile(r'^sequence<(.+?)(?:, (\d+))?>$')
 _LIVE_ARRAY = re.compile(r'^(.+)\[(\d+)\]$')
 
