@@ -10,7 +10,9 @@ driver that answers each odometry message therefore answers a state whose
 status and goal are already out. A new episode starts on the tick after
 one ends. Each finished episode is logged with its return, which is how the
 worked example compares policies. ``rate`` may run robot time faster than
-wall time (``dt`` seconds of robot time per tick).
+wall time (``dt`` seconds of robot time per tick). A command whose speeds are
+not finite is dropped and counted (the robot keeps the last good one): a NaN
+turn rate would otherwise put NaN into every later pose.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from msg_bridge.config import option, validate
+from msg_bridge.drops import DropCounter
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
 from msg_bridge.topics import stream_qos
@@ -48,6 +51,7 @@ class RobotSimNode(Node):
         self.config = declare_config(self, RobotSimConfig)
         self.robot = DiffDrive(declare_config(self, DiffDriveConfig))
         self.command = Twist()
+        self.drops = DropCounter(self.get_logger().warning)
         self.episode = 0
         self.episode_return = 0.0
         self.ended = False
@@ -60,6 +64,10 @@ class RobotSimNode(Node):
         self.create_timer(1.0 / self.config.rate, self.tick)
 
     def on_command(self, msg: Twist) -> None:
+        if not (math.isfinite(msg.linear.x) and math.isfinite(msg.angular.z)):
+            self.drops.drop('/cmd_vel', 'not finite', f'dropped a command: linear.x {msg.linear.x}, '
+                                                      f'angular.z {msg.angular.z}, expected finite speeds')
+            return
         self.command = msg
 
     def tick(self) -> None:
@@ -101,6 +109,9 @@ class RobotSimNode(Node):
         odom.pose.pose.orientation.w = math.cos(robot.heading / 2.0)
         odom.twist.twist = self.command
         self.odom_publisher.publish(odom)
+
+    def close(self) -> None:
+        self.get_logger().info(f'stopping after {self.episode} episodes; dropped: {self.drops.summary()}')
 
 
 def main(args: list[str] | None = None) -> int:
