@@ -1,4 +1,8 @@
-"""The dataset-spec worked example: record a robot through ROS, fit offline, serve the policy back."""
+"""The dataset-spec worked example: record a robot through ROS, fit offline, serve the policy back.
+
+And what the spec bridge does with a robot's bad messages: a topic of the wrong
+type, a sequence too short for the spec, NaN odometry; dropped, counted, survived.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry
+from std_msgs.msg import Float64MultiArray, String
 
+from msg_bridge.codec import decode_step
 from msg_bridge.dataset_spec import load_spec, transitions
+from msg_bridge.topics import STEP_TOPIC, stream_qos
 from rl_agent.fitted_q import main as fitted_q
 from rl_agent.processes import wait_until
 from rl_env_sim.envs.diff_drive import DiffDrive, DiffDriveConfig, heuristic_turn
@@ -82,3 +92,51 @@ def test_robot_example_fitted_policy_beats_behaviour(launch, tmp_path):
     print(f'behaviour mean return {np.mean(behaviour):.3f} over {len(behaviour)} episodes, '
           f'fitted {np.mean(fitted):.3f} over {len(fitted)}; {len(data)} transitions')
     assert np.mean(fitted) > np.mean(behaviour) + 0.5
+
+
+def _odometry(x: float) -> Odometry:
+    msg = Odometry()
+    msg.pose.pose.position.x = x
+    return msg
+
+
+def test_spec_bridge_drops_bad_robot_messages_and_keeps_bridging(launch, probe, tmp_path):
+    spec = tmp_path / 'spec.yaml'
+    spec.write_text(yaml.safe_dump({
+        'observation': ['/odom.pose.pose.position.x', '/arr.data[0:2]'],
+        'action': {'field': '/cmd_vel.angular.z', 'bins': [-1.0, 1.0]},
+        'reward': {'expression': '0'}, 'sampling': {'per_action': True},
+    }))
+    node = probe.node
+    wrong = node.create_publisher(String, '/arr', stream_qos())  # advertised first: a type the spec cannot read
+    odometry = node.create_publisher(Odometry, '/odom', stream_qos())
+    node.create_subscription(Twist, '/cmd_vel', lambda msg: None, stream_qos())  # makes the command topic known
+    steps = []
+    node.create_subscription(Float64MultiArray, STEP_TOPIC, lambda msg: steps.append(decode_step(msg)), stream_qos())
+    bridge = launch('spec_bridge', {'spec': str(spec)})
+    bridge.wait_for(r'not bridging /arr as std_msgs/msg/String: .*/arr.data\[0:2\]: string is not an array', 20)
+    node.destroy_publisher(wrong)  # one participant may not hold one topic with two types
+    arrays = node.create_publisher(Float64MultiArray, '/arr', stream_qos())
+    bridge.wait_for(r'connected', timeout=20)
+    probe.spin_until(lambda: arrays.get_subscription_count() and odometry.get_subscription_count(), 20,
+                     'the bridge subscribed')
+    arrays.publish(Float64MultiArray(data=[1.0]))  # too short for data[0:2]
+    arrays.publish(Float64MultiArray(data=[1.0, 2.0]))
+    arrays.publish(Float64MultiArray(data=[np.nan, 2.0]))  # dropped: the held array stays [1, 2]
+    bridge.wait_for(r'dropped a message on /arr: /arr.data\[0:2\]: .* has 1 values there, the path needs 2', 20)
+    bridge.wait_for(r'dropped a message on /arr: /arr.data\[0:2\] is \[\[nan, 2.0\]\], expected finite', 20)
+
+    def offered(x: float):
+        odometry.publish(_odometry(x))
+        return any(batch.observation[0, 0] == x for batch in steps)
+
+    probe.spin_until(lambda: offered(1.0), 20, 'a step of x = 1')
+    odometry.publish(_odometry(np.nan))
+    bridge.wait_for(r'dropped a message on /odom: /odom.pose.pose.position.x is \[nan\], expected finite', 20)
+    probe.spin_until(lambda: offered(5.0), 20, 'a step of x = 5 after the NaN')
+    observations = np.vstack([batch.observation for batch in steps])
+    assert np.isfinite(observations).all()
+    np.testing.assert_array_equal(observations[-1], [5.0, 1.0, 2.0])
+    bridge.interrupt(timeout=10)
+    summary = re.search(r'dropped: (.*)', bridge.output()).group(1)
+    assert summary == '1 not finite on /arr, 1 shape on /arr, 1 type on /arr, 1 not finite on /odom', summary
