@@ -133,7 +133,7 @@ def _to_npz(options: argparse.Namespace) -> int:
         raise BagError(f'{options.output}: cannot write ({error.strerror or error})') from None
     left_out = sum(steps.skipped.values())
     print(f'{options.output}: {len(steps)} rows from {steps.message_count} messages of {options.topic}'
-          + (f' ({left_out} rows or messages left out)' if left_out else ''))
+          + (f'; left out {left_out} invalid rows and messages' if left_out else ''))
     return 0
 
 

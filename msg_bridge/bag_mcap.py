@@ -138,6 +138,7 @@ class McapFile:
         self.metadata: dict[str, dict[str, str]] = {}
         self.skipped: dict[int, str] = {}
         """byte offset -> why, for every chunk (or other record) left out"""
+        self._notices = 0
         self.complete = False
         self._current: ChunkRef | None = None  # the chunk the next message indexes belong to
         self._scan()
@@ -162,10 +163,16 @@ class McapFile:
         if offset in self.skipped:
             return
         self.skipped[offset] = text
-        if len(self.skipped) <= _MAX_CHUNK_WARNINGS:
-            self._warn(f'{text}; skipped')
-        elif len(self.skipped) == _MAX_CHUNK_WARNINGS + 1:
-            self._warn(f'more corrupt records (the latest: {text}); skipping the rest without a warning')
+        self._notice(f'{text}; skipped')
+
+    def _notice(self, text: str) -> None:
+        """A recovery warning; after the first few of a file, one more says the rest are silent."""
+        self._notices += 1
+        if self._notices <= _MAX_CHUNK_WARNINGS:
+            self._warn(text)
+        elif self._notices == _MAX_CHUNK_WARNINGS + 1:
+            self._warn(f'more corrupt chunks or records (the latest: {text}); '
+                       'the rest are recovered the same way without a warning')
 
     def _scan(self) -> None:
         position, size, data = 8, self.size, self._map
@@ -279,8 +286,8 @@ class McapFile:
         after another; else (no index, or a corrupt one, with a warning) by scanning the chunk.
         """
         if chunk.index and not _index_fits(chunk.index, records):
-            self._warn(f'message index of the chunk at byte {chunk.offset} does not match its records; '
-                       'scanning the chunk instead')
+            self._notice(f'message index of the chunk at byte {chunk.offset} does not match its records; '
+                         'scanning the chunk instead')
             chunk.index = {}
         if chunk.index:
             parts = [offsets for cid, (_, offsets) in chunk.index.items() if channels is None or cid in channels]
@@ -318,7 +325,7 @@ class McapFile:
                 elif opcode == Opcode.CHANNEL:
                     self._add_channel(Channel.read(stream))
             except CORRUPT as error:
-                self._warn(f'a record (opcode {opcode:#04x}) inside a chunk is corrupt ({error}); skipped')
+                self._notice(f'a record (opcode {opcode:#04x}) inside a chunk is corrupt ({error}); skipped')
         return np.array(messages, dtype=np.int64), others
 
     def _channels_from_chunks(self) -> None:

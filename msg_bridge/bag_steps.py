@@ -354,7 +354,7 @@ def _assemble(bag: Reader, topic: str, groups: dict[str, list], info: EnvInfo | 
             raise BagError(f'{bag.path}: no topic {topic} (topics: {", ".join(sorted(bag.topics)) or "none"})')
         if skipped.counts.get('layout unreadable') and not groups:
             raise BagError(f'{skipped.first["layout unreadable"]} (and every other message of {topic})')
-        return StepArrays(np.empty((0, 0)), np.empty(0, np.int64), 0, 0, skipped=dict(skipped.counts))
+        return StepArrays(np.empty((0, ACTION)), np.empty(0, np.int64), 0, 0, skipped=dict(skipped.counts))
     found = groups[columns]
     layout = found[0][0]
     rows = np.vstack([part[1] for part in found])

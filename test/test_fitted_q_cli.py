@@ -121,9 +121,8 @@ def test_fitted_q_cli_nan_reward_skipped_with_a_warning_and_refused_with_strict(
     error = capsys.readouterr().err
     assert 'reward in row 7 is nan' in error and error.count('\n') == 1
     assert main(['train', str(path), '--out', str(tmp_path / 'fit'), '--no-progress']) == 0
-    warning = capsys.readouterr().err.splitlines()
-    assert warning == [line for line in warning if line.startswith('fitted_q: warning: skipped 1 row (reward not finite)')]
-    assert len(warning) == 1 and 'reward in row 7 is nan' in warning[0]
+    (warning,) = capsys.readouterr().err.splitlines()
+    assert warning.startswith('fitted_q: warning: skipped 1 row (reward not finite)') and 'row 7 is nan' in warning
     summary = json.loads((tmp_path / 'fit' / 'summary.json').read_text())
     steps = {}  # (env, episode) -> the steps of the good rows, counted by hand: moves k -> k + 1 both present
     for row in np.delete(rows, 7, axis=0):
