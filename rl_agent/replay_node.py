@@ -77,8 +77,9 @@ from rl_agent.request_limiter import RequestLimiter
 __all__ = ['ReplayConfig', 'ReplayNode', 'ReplayClient', 'MAX_BATCH_SIZE', 'MAX_BATCH_BYTES', 'main']
 
 MAX_BATCH_SIZE = 65_536
-MAX_BATCH_BYTES = 64 << 20
-"""Largest reply: a request for more rows than fit (for the env's widths) is refused."""
+MAX_BATCH_BYTES = 4 << 20
+"""Largest reply: a request for more rows than fit (for the env's widths) is refused. The batch publisher
+keeps up to ``qos_depth`` replies for a slow subscriber, so this bounds that history too (400 MB at 100)."""
 MAX_ENV_NODES = 256
 """Env nodes (index ranges) of one problem stored from; an env_info beyond them is dropped."""
 

@@ -32,6 +32,7 @@ from msg_bridge.codec import (
     encode_replay_batch,
     encode_step,
 )
+from msg_bridge.contract import REPLAY_BATCH_COLUMNS
 from msg_bridge.topics import (
     ENV_INFO_TOPIC,
     REPLAY_BATCH_TOPIC,
@@ -41,7 +42,7 @@ from msg_bridge.topics import (
     stream_qos,
 )
 from rl_agent.policy_file import load_arrays
-from rl_agent.replay_node import MAX_BATCH_SIZE, ReplayClient
+from rl_agent.replay_node import MAX_BATCH_BYTES, ReplayClient
 from rl_agent.replay_store import ReplayStore
 from rl_agent.request_limiter import OVER_RATE, TOO_MANY_CLIENTS, RequestLimiter
 
@@ -148,14 +149,14 @@ def test_replay_request_flood_of_one_client_is_capped_and_others_are_still_serve
     for index, state in enumerate([0.0, 4.0, 8.0]):  # two transitions of env 3
         topics['step'].publish(step(3, 7, index, np.nan if index == 0 else 1.0, [[state]]))
     probe.spin_until(lambda: stats(probe).get('size') == 2, 10, 'two stored transitions')
-    replies: list[int] = []
-    probe.node.create_subscription(Float64MultiArray, REPLAY_BATCH_TOPIC,
-                                   lambda msg: replies.append(decode_replay_batch(msg, FROZEN_LAKE).client),
-                                   stream_qos(1000))
+    replies: list[tuple[int, int]] = []  # (client, rows) of each reply
+    probe.node.create_subscription(Float64MultiArray, REPLAY_BATCH_TOPIC, lambda msg: replies.append(
+        (decode_replay_batch(msg, FROZEN_LAKE).client, len(decode_replay_batch(msg, FROZEN_LAKE)))), stream_qos(1000))
     started = time.monotonic()
     for request in range(flood):
         topics['request'].publish(encode_batch_request(BatchRequest(7, request, 4)))
-    topics['request'].publish(encode_batch_request(BatchRequest(7, flood, MAX_BATCH_SIZE + 1)))
+    cap = MAX_BATCH_BYTES // (8 * (len(REPLAY_BATCH_COLUMNS) + 3))  # action[1], obs[1], next_obs[1]
+    topics['request'].publish(encode_batch_request(BatchRequest(7, flood, cap + 1)))
     probe.spin_until(lambda: stats(probe)['requests'] == flood, 20, 'the node to take every request')
     elapsed = time.monotonic() - started
     probe.spin_until(lambda: 'batch_size invalid on /rl/replay/request' in stats(probe)['dropped'], 10,
@@ -171,6 +172,8 @@ def test_replay_request_flood_of_one_client_is_capped_and_others_are_still_serve
     probe.spin_until(lambda: client.connected, 10, 'the honest client to connect')
     client.request(5)
     probe.spin_until(lambda: len(honest) == 5, 10, 'five answers to a client of its own')
+    topics['request'].publish(encode_batch_request(BatchRequest(8, 0, cap)))  # the largest batch there is
+    probe.spin_until(lambda: (8, cap) in replies, 10, f'a batch of {cap} rows')
 
 
 def vm_peak_mb(pid: int) -> float:
