@@ -65,7 +65,7 @@ def _tabular(info: EnvInfo, algorithm: str) -> tuple[int, int]:
 def _fitted_q(info: EnvInfo, config: FittedQConfig) -> FittedQAgent:
     if info.num_actions is None:
         raise ConfigError(f'algorithm \'fitted_q\' needs discrete actions, env {info.env!r} has none')
-    return FittedQAgent(info.num_actions, info.num_states, config)
+    return FittedQAgent(info.num_actions, info.num_states, config, info.observation_size)
 
 
 ALGORITHMS: dict[str, AlgorithmEntry] = {

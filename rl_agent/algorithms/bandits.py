@@ -29,10 +29,11 @@ import numpy as np
 
 from msg_bridge.config import option, validate
 from msg_bridge.contract import EnvInfo
-from msg_bridge.errors import ConfigError
+from msg_bridge.errors import ConfigError, PolicyFileError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.env_slots import EnvSlots, grow_rows
 from rl_agent.algorithms.q_learning import epsilon_greedy
+from rl_agent.policy_file import check_nonnegative
 
 __all__ = [
     'EpsilonGreedyConfig', 'UcbConfig', 'ThompsonConfig', 'LinUcbConfig',
@@ -145,6 +146,8 @@ class _ArmStatistics:
         return {'env_index': self.slots.env_index, 'counts': self.counts, 'sums': self.sums}
 
     def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """:raises PolicyFileError: for negative counts."""
+        check_nonnegative(arrays, 'counts')
         self.slots = EnvSlots(arrays['env_index'])
         self.counts = arrays['counts'].astype(np.float64)
         self.sums = arrays['sums'].astype(np.float64)
@@ -199,6 +202,12 @@ class ThompsonSampling(_ArmStatistics):
         precision = 1.0 / config.prior_std**2 + counts / config.noise_std**2
         mean = (config.prior_mean / config.prior_std**2 + sums / config.noise_std**2) / precision
         return mean + self.rng.standard_normal(mean.shape) / np.sqrt(precision)
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """:raises PolicyFileError: for negative counts or, with the Beta posterior, sums outside [0, counts]."""
+        if self.posterior == 'beta' and ((arrays['sums'] < 0) | (arrays['sums'] > arrays['counts'])).any():
+            raise PolicyFileError('array \'sums\' holds successes outside [0, counts], which no Beta posterior has')
+        super().load_state(arrays)
 
     def metadata(self) -> dict:
         return {**super().metadata(), 'posterior': self.posterior}
@@ -284,6 +293,8 @@ class LinUcb:
         return {'env_index': self.slots.env_index, 'a_inverse': self.a_inverse, 'b': self.b, 'counts': self.counts}
 
     def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """:raises PolicyFileError: for negative counts."""
+        check_nonnegative(arrays, 'counts')
         self.slots = EnvSlots(arrays['env_index'])
         self.a_inverse = arrays['a_inverse'].astype(np.float64)
         self.b = arrays['b'].astype(np.float64)

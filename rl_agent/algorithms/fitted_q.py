@@ -40,6 +40,7 @@ import numpy as np
 from msg_bridge.config import option, validate
 from msg_bridge.errors import BagError, ConfigError, PolicyFileError
 from msg_bridge.transitions import Transitions
+from rl_agent.algorithms.fitted_q_checks import check_q_arrays
 from rl_agent.algorithms.planning import greedy
 from rl_agent.algorithms.q_learning import epsilon_greedy
 
@@ -717,8 +718,10 @@ class FittedQAgent:
 
     per_env_arrays: tuple[str, ...] = ()
 
-    def __init__(self, num_actions: int, num_states: int | None, config: FittedQConfig) -> None:
+    def __init__(self, num_actions: int, num_states: int | None, config: FittedQConfig,
+                 observation_size: int | None = None) -> None:
         self.num_actions, self.num_states, self.config = num_actions, num_states, config
+        self.observation_size = observation_size  # bounds a saved forest's split columns, when known
         self.q: QFunction | None = None
         self.rng = np.random.default_rng(config.seed)
         self.data: list[Transitions] = []
@@ -759,16 +762,10 @@ class FittedQAgent:
     def load_state(self, arrays: dict[str, np.ndarray]) -> None:
         """Serve a saved fit.
 
-        :raises PolicyFileError: when it names no regressor, or fits another env.
+        :raises PolicyFileError: when it names no regressor, fits another env or is malformed.
         """
-        if 'regressor' not in arrays:
-            raise PolicyFileError('fitted_q policy: array \'regressor\' is missing')
-        q = q_function(str(arrays['regressor']), arrays)
-        table = getattr(q, 'q_values', None)
-        if table is not None and table.shape != (self.num_states, self.num_actions):
-            raise PolicyFileError(f'fitted_q policy: table of shape {list(table.shape)}, this env needs '
-                                  f'{[self.num_states, self.num_actions]}')
-        self.q = q
+        check_q_arrays(arrays, self.num_actions, self.num_states, self.observation_size)
+        self.q = q_function(str(arrays['regressor']), arrays)
 
     def metadata(self) -> dict:
         return {'algorithm': 'fitted_q', 'steps': self.steps, 'config': dataclasses.asdict(self.config),

@@ -26,6 +26,7 @@ from msg_bridge.config import option, validate
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.planning import expectimax, value_iteration
 from rl_agent.algorithms.q_learning import epsilon_greedy, linear_epsilon
+from rl_agent.policy_file import check_nonnegative
 
 __all__ = ['ModelBasedConfig', 'ModelBased', 'CountModel']
 
@@ -148,6 +149,8 @@ class ModelBased:
         }
 
     def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """:raises PolicyFileError: for negative counts."""
+        check_nonnegative(arrays, 'continuing', 'terminations')
         self.model.continuing = arrays['continuing'].astype(np.float64)
         self.model.terminations = arrays['terminations'].astype(np.float64)
         self.model.reward_sum = arrays['reward_sum'].astype(np.float64)
