@@ -24,18 +24,22 @@ HALLWAY_MAX_STEPS = 100
 GRID_MAX_STEPS = 200
 
 
+GRID_OPTIONS = ('map', 'slip', 'step_reward', 'goal_reward', 'pit_reward')
+OWN_ENVS = ('hallway', 'gridworld') + BANDITS
+
+
 def _gridworld(options: dict) -> TabularModel:
+    unknown = sorted(set(options) - set(GRID_OPTIONS))
+    if unknown:
+        raise ConfigError(f'gridworld options {unknown}: unknown, allowed are {", ".join(GRID_OPTIONS)}')
     options = dict(options)
     rows = options.pop('map', 'rooms')
     if isinstance(rows, str):
         if rows not in GRID_MAPS:
-            raise ConfigError(f'gridworld map {rows!r}: unknown, use one of {sorted(GRID_MAPS)} or a list of rows')
+            raise ConfigError(f'gridworld map {rows[:100]!r}: unknown, use one of {sorted(GRID_MAPS)} '
+                              'or a list of rows')
         rows = GRID_MAPS[rows]
-    try:
-        return gridworld_model(rows, **options)
-    except TypeError:
-        raise ConfigError(f'gridworld options {options!r}: allowed are map, slip, step_reward, '
-                          'goal_reward, pit_reward') from None
+    return gridworld_model(rows, **options)
 
 
 def make_env(name: str, num_envs: int = 1, max_episode_steps: int | None = None,
@@ -46,6 +50,11 @@ def make_env(name: str, num_envs: int = 1, max_episode_steps: int | None = None,
     :raises ConfigError: for an unknown name or options the env does not take.
     """
     options = options or {}
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f'env {name!r}: empty, use one of {", ".join(OWN_ENVS)} or a Gymnasium id '
+                          'such as FrozenLake-v1')
+    if not isinstance(options, dict):
+        raise ConfigError(f'env {name!r} options {options!r:.200}: expected a mapping')
     if name == 'hallway':
         if options:
             raise ConfigError(f'hallway takes no options, got {options!r}')

@@ -16,6 +16,8 @@ env_sim node publishes as ground truth.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from msg_bridge.errors import ConfigError
@@ -147,12 +149,19 @@ class ContextualBandit(BatchEnv):
         return self._regret.copy()
 
 
-def _positive(name: str, options: dict, key: str, default, kind: type):
+MAX_ARMS = 10_000
+MAX_CONTEXT_SIZE = 10_000
+MAX_NOISE = 1e12
+MAX_BANDIT_ENTRIES = 1 << 27
+"""Most numbers the arm means (or weights) of all envs may take: 1 GiB of float64."""
+
+
+def _positive(name: str, options: dict, key: str, default, kind: type, high: float):
     value = options.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0 or (
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= high or (
         kind is int and value != int(value)
     ):
-        raise ConfigError(f'{name} option {key} = {value!r}: expected a positive {kind.__name__}')
+        raise ConfigError(f'{name} option {key} = {value!r:.100}: expected a positive {kind.__name__} up to {high:g}')
     return kind(value)
 
 
@@ -160,12 +169,12 @@ def _means(name: str, options: dict, arms: str) -> list[float] | None:
     means = options.get('means')
     if means is None:
         return None
-    if not isinstance(means, list) or len(means) < 2 or not all(
-        isinstance(m, (int, float)) and not isinstance(m, bool) for m in means
+    if not isinstance(means, list) or not 2 <= len(means) <= MAX_ARMS or not all(
+        isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) for m in means
     ):
-        raise ConfigError(f'{name} option means = {means!r}: expected a list of at least 2 numbers')
+        raise ConfigError(f'{name} option means = {means!r:.200}: expected a list of 2 to {MAX_ARMS} finite numbers')
     if arms == 'bernoulli' and not all(0.0 <= m <= 1.0 for m in means):
-        raise ConfigError(f'{name} option means = {means!r}: Bernoulli arms need probabilities in [0, 1]')
+        raise ConfigError(f'{name} option means = {means!r:.200}: Bernoulli arms need probabilities in [0, 1]')
     return [float(m) for m in means]
 
 
@@ -185,10 +194,15 @@ def make_bandit(name: str, num_envs: int, max_episode_steps: int | None, options
     if unknown:
         raise ConfigError(f'{name} options {sorted(unknown)}: unknown, allowed are {sorted(allowed)}')
     limit = max_episode_steps or BANDIT_MAX_STEPS
-    num_arms = _positive(name, options, 'num_arms', 10, int)
-    if name == 'contextual_bandit':
-        return ContextualBandit(num_envs, limit, num_arms=num_arms, noise=_positive(name, options, 'noise', 1.0, float),
-                                context_size=_positive(name, options, 'context_size', 5, int))
+    num_arms = _positive(name, options, 'num_arms', 10, int, MAX_ARMS)
+    noise = _positive(name, options, 'noise', 1.0, float, MAX_NOISE)
+    context_size = _positive(name, options, 'context_size', 5, int, MAX_CONTEXT_SIZE)
     arms = name.removesuffix('_bandit')
-    return ArmedBandit(num_envs, limit, arms=arms, num_arms=num_arms, means=_means(name, options, arms),
-                       noise=_positive(name, options, 'noise', 1.0, float))
+    means = None if name == 'contextual_bandit' else _means(name, options, arms)
+    per_env = (len(means) if means else num_arms) * (context_size + 1 if name == 'contextual_bandit' else 1)
+    if num_envs * per_env > MAX_BANDIT_ENTRIES:
+        raise ConfigError(f'{name}: {num_envs} envs of {per_env} arm parameters each are more than '
+                          f'{MAX_BANDIT_ENTRIES} numbers; use fewer envs or arms')
+    if name == 'contextual_bandit':
+        return ContextualBandit(num_envs, limit, num_arms=num_arms, noise=noise, context_size=context_size)
+    return ArmedBandit(num_envs, limit, arms=arms, num_arms=num_arms, means=means, noise=noise)

@@ -9,6 +9,8 @@ directions instead (half each). Bumping a wall or the edge stays in place.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from msg_bridge.errors import ConfigError
@@ -33,6 +35,8 @@ GRID_MAPS = {
 }
 MOVES = ((0, -1), (1, 0), (0, 1), (-1, 0))
 CELLS = set('S.#GP')
+MAX_CELLS = 1 << 16
+"""Largest map (cells) compiled: a 256 x 256 grid, a few seconds to build."""
 
 
 def parse_map(rows: list[str]) -> np.ndarray:
@@ -40,15 +44,19 @@ def parse_map(rows: list[str]) -> np.ndarray:
 
     :raises ConfigError: naming the row and character that are wrong.
     """
-    if not rows or any(len(row) != len(rows[0]) for row in rows):
-        raise ConfigError(f'grid map: rows must be non-empty and of equal length, got {rows!r}')
+    if not isinstance(rows, list) or not all(isinstance(row, str) for row in rows):
+        raise ConfigError(f'grid map {rows!r:.200}: expected a map name or a list of rows (strings)')
+    if not rows or not rows[0] or any(len(row) != len(rows[0]) for row in rows):
+        raise ConfigError(f'grid map: rows must be non-empty and of equal length, got {rows!r:.200}')
+    if len(rows) * len(rows[0]) > MAX_CELLS:
+        raise ConfigError(f'grid map of {len(rows)} x {len(rows[0])} cells: at most {MAX_CELLS} cells')
     for number, row in enumerate(rows):
         unknown = set(row) - CELLS
         if unknown:
-            raise ConfigError(f'grid map row {number} {row!r}: unknown cells {sorted(unknown)}, use S . # G P')
+            raise ConfigError(f'grid map row {number} {row!r:.200}: unknown cells {sorted(unknown)}, use S . # G P')
     grid = np.array([list(row) for row in rows])
     if not (grid == 'S').any():
-        raise ConfigError(f'grid map: no start cell S in {rows!r}')
+        raise ConfigError(f'grid map: no start cell S in {rows!r:.200}')
     return grid
 
 
@@ -56,6 +64,10 @@ def gridworld_model(
     rows: list[str], slip: float = 0.0, step_reward: float = 0.0,
     goal_reward: float = 1.0, pit_reward: float = -1.0,
 ) -> TabularModel:
+    for name, value in (('slip', slip), ('step_reward', step_reward), ('goal_reward', goal_reward),
+                        ('pit_reward', pit_reward)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f'grid {name} = {value!r:.100}: expected a finite number')
     if not 0.0 <= slip <= 1.0:
         raise ConfigError(f'grid slip = {slip!r}: must be in [0, 1]')
     grid = parse_map(rows)

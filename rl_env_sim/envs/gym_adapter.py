@@ -9,6 +9,8 @@ instances stepped in a loop, which is what Gymnasium itself offers.
 
 from __future__ import annotations
 
+import difflib
+
 import gymnasium as gym
 import numpy as np
 
@@ -20,12 +22,26 @@ __all__ = ['make_gym_env', 'gym_model', 'GymLoopEnv']
 
 
 def _make(env_id: str, options: dict) -> gym.Env:
+    """Build a registered Gymnasium env.
+
+    Only ids in Gymnasium's registry are made: ``gym.make('module:Env-v0')``
+    would import any module an env name gives. An env's constructor may raise
+    anything on options it does not take (FrozenLake: KeyError for an unknown
+    ``map_name``), so every error it raises becomes the one-line ConfigError.
+
+    :raises ConfigError: for an unregistered id or options the env refuses.
+    """
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
+        hint = f'; did you mean {", ".join(close)}?' if close else ''
+        raise ConfigError(f'env {env_id[:200]!r}: unknown, use hallway, gridworld, a bandit or a registered '
+                          f'Gymnasium id such as FrozenLake-v1{hint}')
     try:
         return gym.make(env_id, **options)
-    except gym.error.Error as error:
-        raise ConfigError(f'env {env_id!r} with options {options!r}: {error}') from None
-    except TypeError as error:
-        raise ConfigError(f'env {env_id!r}: bad options {options!r}: {error}') from None
+    except Exception as error:  # a third-party constructor's refusal, translated once here
+        detail = str(error).splitlines()[0][:200] if str(error) else ''
+        raise ConfigError(f'env {env_id!r}: options {options!r:.200} refused ({type(error).__name__}: '
+                          f'{detail})') from None
 
 
 def gym_model(env: gym.Env) -> TabularModel | None:
