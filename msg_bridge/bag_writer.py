@@ -63,6 +63,28 @@ def _end_of_file(records: list[Schema | Channel]) -> bytes:
     return builder.end() + MCAP0_MAGIC
 
 
+class _Output:
+    """The .mcap file as the MCAP writer sees it; bytes counted, so ``tell`` makes no system call."""
+
+    def __init__(self, path: Path) -> None:
+        self._file = open(path, 'wb')
+        self.position = 0
+
+    def write(self, data: bytes) -> int:
+        self._file.write(data)
+        self.position += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.position
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
 class Writer:
     """Write a rosbag2 bag directory; a context manager, closed (metadata written) on exit.
 
@@ -92,7 +114,7 @@ class Writer:
         self._channels: dict[str, int] = {}
         self._records: dict[str, tuple[Schema, Channel]] = {}  # per topic, as in the current file
         self._mcap: McapWriter | None = None
-        self._stream = None
+        self._stream: _Output | None = None
         self._file: FileInfo | None = None
         self._file_end = 0
         self._committed = _copy(self.metadata)
@@ -138,7 +160,7 @@ class Writer:
     def _open_file(self) -> None:
         name = f'{self.path.name}_{len(self.metadata.files)}.mcap'
         self._file = FileInfo(name)
-        self._stream = open(self.path / name, 'wb')
+        self._stream = _Output(self.path / name)
         self._mcap = McapWriter(self._stream, chunk_size=self.chunk_size,
                                 compression=COMPRESSIONS[self.compression])
         self._mcap.start(profile='ros2', library=LIBRARY)
@@ -196,13 +218,16 @@ class Writer:
             raise BagError(f'{self.path}: topic {topic} was not added; call add_topic first')
         if self._file.message_count and self._due_split(log_time):
             self.split()
-        with self._disk():
-            position = self._stream.tell()
+        position = self._stream.position
+        try:  # not `with self._disk()`: this is the per-message path
             self._mcap.add_message(self._channels[topic], log_time, data,
                                    log_time if publish_time is None else publish_time, sequence)
             self._count(topic, log_time)
-            if self._stream.tell() != position:  # a chunk went out, this message in it
+            if self._stream.position != position:  # a chunk went out, this message in it
                 self._commit()
+        except OSError as error:
+            self._fail(error)
+            raise self.error from None
 
     def _due_split(self, log_time: int) -> bool:
         if self.max_file_size and self._stream.tell() >= self.max_file_size:
