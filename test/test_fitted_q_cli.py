@@ -9,6 +9,7 @@ latched ``/rl/env_info``, as the recorder writes them); the shipped bags in
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import asdict
 from pathlib import Path
 
@@ -206,3 +207,58 @@ def test_fitted_q_cli_bags_of_different_envs_named(tmp_path, capsys):
     assert main(['train', str(lake), str(cliff), '--out', str(tmp_path / 'fit'), '--no-progress']) == 2
     error = capsys.readouterr().err
     assert 'the bags hold different envs' in error and 'FrozenLake-v1' in error and 'CliffWalking-v1' in error
+
+
+def test_fitted_q_cli_online_ends_at_once_when_env_sim_exits(tmp_path, ros_env):
+    from bounded import run_command
+    from launch import executable
+
+    result = run_command([executable('fitted_q'), 'online', '--env', 'NoSuchEnv-v0', '--steps', '100',
+                          '--out', str(tmp_path / 'online')], timeout=60.0, env=ros_env)
+    assert result.returncode == 2, result.stderr
+    (line,) = result.stderr.splitlines()
+    assert line.startswith('fitted_q: error: env_sim exited with 2 while waiting for the recorder') and \
+        'NoSuchEnv-v0' in line, line
+    assert result.seconds < 15.0  # node start-up (rclpy import) and one poll; it used to wait forever
+
+
+def _child_pid(parent: int, name: str) -> int | None:
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            ppid = int((entry / 'stat').read_text().rsplit(')', 1)[1].split()[1])
+            command = (entry / 'cmdline').read_bytes().split(b'\0')
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == parent and any(Path(part.decode(errors='replace')).name == name for part in command[:2]):
+            return int(entry.name)
+    return None
+
+
+@pytest.mark.slow
+def test_fitted_q_cli_online_ends_at_once_when_env_sim_dies_while_learning(tmp_path, ros_env):
+    import signal
+    import subprocess
+    import time
+
+    from launch import executable, wait_until
+
+    out = tmp_path / 'online'
+    command = [executable('fitted_q'), 'online', '--env', 'FrozenLake-v1', '--steps', '10000000', '--out', str(out)]
+    online = subprocess.Popen(command, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_until(lambda: 'steps=' in ((out / 'learner.log').read_text() if (out / 'learner.log').exists()
+                                         else ''), 60, 'the learner to take steps')
+        pid = _child_pid(online.pid, 'env_sim')
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        killed = time.monotonic()
+        _, stderr = online.communicate(timeout=30)
+        assert time.monotonic() - killed < 5.0
+    finally:
+        online.kill()
+        online.wait()
+    assert online.returncode == 2
+    (line,) = stderr.splitlines()
+    assert line.startswith('fitted_q: error: env_sim exited with -9 while waiting for 10000000 online fitted-Q steps')
