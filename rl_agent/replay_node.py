@@ -74,7 +74,8 @@ from rl_agent.replay_file import read_replay
 from rl_agent.replay_store import ReplayStore
 from rl_agent.request_limiter import RequestLimiter
 
-__all__ = ['ReplayConfig', 'ReplayNode', 'ReplayClient', 'MAX_BATCH_SIZE', 'MAX_BATCH_BYTES', 'main']
+__all__ = ['ReplayConfig', 'ReplayNode', 'ReplayClient', 'MAX_BATCH_SIZE', 'MAX_BATCH_BYTES', 'max_batch_size',
+           'main']
 
 MAX_BATCH_SIZE = 65_536
 MAX_BATCH_BYTES = 4 << 20
@@ -82,6 +83,12 @@ MAX_BATCH_BYTES = 4 << 20
 keeps up to ``qos_depth`` replies for a slow subscriber, so this bounds that history too (400 MB at 100)."""
 MAX_ENV_NODES = 256
 """Env nodes (index ranges) of one problem stored from; an env_info beyond them is dropped."""
+
+
+def max_batch_size(info: EnvInfo) -> int:
+    """The most rows a request may ask for with this env's widths: ``MAX_BATCH_SIZE`` within ``MAX_BATCH_BYTES``."""
+    row_bytes = 8 * (len(REPLAY_BATCH_COLUMNS) + info.action_size + 2 * info.observation_size)
+    return max(1, min(MAX_BATCH_SIZE, MAX_BATCH_BYTES // row_bytes))
 
 
 @dataclass
@@ -162,8 +169,7 @@ class ReplayNode(Node):
         self.envs.add(info)
         config = self.config
         self.store = ReplayStore(config.capacity, info.observation_size, info.action_size, config.seed)
-        row_bytes = 8 * (len(REPLAY_BATCH_COLUMNS) + info.action_size + 2 * info.observation_size)
-        self.batch_cap = max(1, min(MAX_BATCH_SIZE, MAX_BATCH_BYTES // row_bytes))
+        self.batch_cap = max_batch_size(info)
         if self.file is not None:
             self.restore(info)
         self.builder = TransitionBuilder(info.action_size)

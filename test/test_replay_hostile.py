@@ -42,7 +42,7 @@ from msg_bridge.topics import (
     stream_qos,
 )
 from rl_agent.policy_file import load_arrays
-from rl_agent.replay_node import MAX_BATCH_BYTES, ReplayClient
+from rl_agent.replay_node import MAX_BATCH_BYTES, MAX_BATCH_SIZE, ReplayClient, max_batch_size
 from rl_agent.replay_store import ReplayStore
 from rl_agent.request_limiter import OVER_RATE, TOO_MANY_CLIENTS, RequestLimiter
 
@@ -155,7 +155,8 @@ def test_replay_request_flood_of_one_client_is_capped_and_others_are_still_serve
     started = time.monotonic()
     for request in range(flood):
         topics['request'].publish(encode_batch_request(BatchRequest(7, request, 4)))
-    cap = MAX_BATCH_BYTES // (8 * (len(REPLAY_BATCH_COLUMNS) + 3))  # action[1], obs[1], next_obs[1]
+    cap = max_batch_size(FROZEN_LAKE)
+    assert cap == MAX_BATCH_BYTES // (8 * (len(REPLAY_BATCH_COLUMNS) + 3)) < MAX_BATCH_SIZE  # action, obs, next_obs
     topics['request'].publish(encode_batch_request(BatchRequest(7, flood, cap + 1)))
     probe.spin_until(lambda: stats(probe)['requests'] == flood, 20, 'the node to take every request')
     elapsed = time.monotonic() - started
