@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from msg_bridge.codec import step_array
 from msg_bridge.contract import ActionBatch, EnvInfo
+from msg_bridge.errors import InvalidMessage, PolicyFileError, RlError
 from msg_bridge.transitions import TransitionBuilder
 from rl_agent.algorithms import Agent, algorithm_entry
 from rl_agent.algorithms.planning import evaluate_policy, start_value, value_iteration
@@ -107,11 +109,22 @@ def evaluate(agent: Agent, env: BatchEnv, gamma: float, episodes: int = 100, see
 
 
 def _load(path: str) -> tuple[Agent, BatchEnv, dict]:
-    """Rebuild the env and the agent a policy file was trained with, and load its arrays."""
+    """Rebuild the env and the agent a policy file was trained with, and load its arrays.
+
+    :raises PolicyFileError: metadata without a valid env description or config, or bad arrays.
+    :raises ConfigError: an algorithm or env this build does not know.
+    """
     _, metadata = load_arrays(path)
-    info = EnvInfo(**metadata['env'])
+    try:
+        info = EnvInfo.from_dict(metadata.get('env'), what=f'{path}: env')
+    except InvalidMessage as error:
+        raise PolicyFileError(str(error)) from None
     entry = algorithm_entry(metadata['algorithm'])
-    agent = entry.build(info, entry.config(**metadata.get('config', {})))
+    try:
+        config = entry.config(**metadata.get('config', {}))
+    except TypeError as error:
+        raise PolicyFileError(f'{path}: config does not fit {metadata["algorithm"]!r} ({error})') from None
+    agent = entry.build(info, config)
     restore(agent, path, metadata['algorithm'])
     env = make_env(info.env, info.num_envs, info.max_episode_steps, info.options)
     return agent, env, metadata
@@ -124,7 +137,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--gamma', type=float, help='discount of the exact value (default: the policy\'s own)')
     parser.add_argument('--seed', type=int, default=0, help='seed of the evaluation episodes')
     options = parser.parse_args(argv)
-    agent, env, metadata = _load(options.policy)
+    try:
+        agent, env, metadata = _load(options.policy)
+    except RlError as error:
+        print(f'error: {error}', file=sys.stderr)
+        return 2
     gamma = options.gamma if options.gamma is not None else metadata.get('config', {}).get('gamma', 0.99)
     report = evaluate(agent, env, gamma, options.episodes, options.seed)
     print(json.dumps({**report.as_dict(), 'algorithm': metadata['algorithm'], 'steps': metadata.get('steps')}))

@@ -53,12 +53,22 @@ class AlgorithmEntry:
     build: Callable[[EnvInfo, Any], Agent]
 
 
+MAX_TABLE_ENTRIES = 1 << 27
+"""Most numbers a tabular learner's table may hold (1 GiB of float64); model_based's counts are S x A x S."""
+
+
 def _tabular(info: EnvInfo, algorithm: str) -> tuple[int, int]:
+    """:raises ConfigError: without discrete states and actions, or for a table past ``MAX_TABLE_ENTRIES``."""
     if info.num_states is None or info.num_actions is None:
         raise ConfigError(
             f'algorithm {algorithm!r} needs a discrete state index and discrete actions, '
             f'env {info.env!r} has num_states={info.num_states}, num_actions={info.num_actions}'
         )
+    entries = info.num_states * info.num_actions * (info.num_states if algorithm == 'model_based' else 1)
+    if entries > MAX_TABLE_ENTRIES:
+        raise ConfigError(f'algorithm {algorithm!r} on env {info.env!r} (num_states={info.num_states}, '
+                          f'num_actions={info.num_actions}) needs a table of {entries} numbers, '
+                          f'more than {MAX_TABLE_ENTRIES}')
     return info.num_states, info.num_actions
 
 

@@ -76,7 +76,9 @@ class Features:
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         if self.num_states is not None:
-            return np.eye(self.num_states)[observation[:, 0].astype(np.int64)]
+            features = np.zeros((len(observation), self.num_states))
+            features[np.arange(len(observation)), observation[:, 0].astype(np.int64)] = 1.0
+            return features
         return np.hstack([observation, np.ones((len(observation), 1))])
 
 
@@ -149,13 +151,17 @@ class PolicySearch:
         logits = features @ theta if theta.ndim == 2 else np.einsum('nf,nfa->na', features, theta)
         return softmax(logits)
 
+    def behaviour(self, observation: np.ndarray, env_index: np.ndarray | None = None) -> np.ndarray:
+        """P(a | s) that each row's env explores by: under its pair's perturbed theta in finite differences."""
+        if self.config.estimator != 'finite_difference':
+            return self.probabilities(observation)
+        return self.probabilities(observation, self._row_theta(self._slots(env_index, len(observation))))
+
     def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         """Sample from the (perturbed, in finite differences) policy; greedy on theta without exploring."""
         if not explore:
             return np.argmax(self.features(observation) @ self.theta, axis=1)
-        perturbed = self.config.estimator == 'finite_difference'
-        theta = self._row_theta(self._slots(env_index, len(observation))) if perturbed else None
-        probabilities = self.probabilities(observation, theta)
+        probabilities = self.behaviour(observation, env_index)
         draw = self.rng.random(len(observation))[:, None]
         actions = np.minimum((draw >= probabilities.cumsum(axis=1)).sum(axis=1), self.num_actions - 1)
         return actions
