@@ -139,7 +139,10 @@ class Writer:
             self.path.mkdir(parents=True, exist_ok=True)
             (self.path / RESERVE_FILE).write_bytes(bytes(RESERVE_BYTES))
         except OSError as error:
-            raise BagError(describe_write_error(error, self.path, 'bag')) from None
+            self._release_reserve()
+            with suppress(OSError):
+                self.path.rmdir()  # only if empty: leave nothing behind a bag that never started
+            raise BagError(describe_write_error(error, self.path, 'bag') + '; the bag was not started') from None
         self.state = 'open'
         with self._disk():
             self._open_file()

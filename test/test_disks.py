@@ -9,6 +9,7 @@ Mounting needs root (or CAP_SYS_ADMIN); without it these tests skip and say so.
 from __future__ import annotations
 
 import errno
+import os
 import re
 import subprocess
 import sys
@@ -70,7 +71,7 @@ def fill(disk: Path, leave: int = 0) -> Path:
         except OSError as error:
             assert error.errno == errno.ENOSPC
     if leave:
-        filler.truncate(max(filler.stat().st_size - leave, 0))
+        os.truncate(filler, max(filler.stat().st_size - leave, 0))
     return filler
 
 
@@ -123,11 +124,12 @@ def test_disks_check_writable_does_not_refuse_a_full_disk(small_disk):
 
 # -- bag_writer.Writer on a disk that fills up ------------------------------------------------------------
 
-def write_until_full(path: Path, compression: str, sizes: int = 3000) -> tuple[list[bytes], BagError]:
+def write_until_full(path: Path, compression: str, sizes: int = 3000, max_file_size: int = 0,
+                     ) -> tuple[list[bytes], BagError]:
     """Incompressible messages until the writer gives up; returns what was handed to it and its error."""
     rng = np.random.default_rng(7)
     sent: list[bytes] = []
-    writer = Writer(path, compression=compression, chunk_size=8192)
+    writer = Writer(path, compression=compression, chunk_size=8192, max_file_size=max_file_size)
     writer.open()
     writer.add_topic(STEP_TOPIC, STEP_TYPE)
     with pytest.raises(BagError) as caught:
@@ -151,6 +153,17 @@ def test_disks_writer_full_disk_closes_the_bag_with_what_reached_the_disk(small_
     assert 100 < kept < len(sent)  # 1 MiB holds a few hundred 3 kB messages, not all that were sent
     assert data == sent[:kept]  # the first ones, intact, in order
     assert sorted(p.name for p in path.iterdir()) == ['bag_0.mcap', METADATA_FILE]  # no reserve left
+
+
+def test_disks_writer_full_disk_in_a_later_split_file_keeps_the_earlier_files(small_disk):
+    path = small_disk / 'bag'
+    sent, error = write_until_full(path, 'none', max_file_size=150_000)
+    kept = int(re.search(r'closed with the (\d+) messages written before', str(error)).group(1))
+    stated, read, seen, data = bag_counts(path)
+    assert stated == read == seen == kept and data == sent[:kept]
+    with Reader(path) as reader:
+        files = [entry.path for entry in reader.metadata().files]
+    assert len(files) >= 3 and sorted(p.name for p in path.glob('*.mcap')) == sorted(files)
 
 
 def test_disks_writer_close_on_a_full_disk_keeps_every_message(small_disk):
@@ -244,6 +257,16 @@ def test_disks_recorder_full_disk_stops_with_one_line_and_a_readable_bag(launch,
     assert stated == read == seen == kept and kept > 50
     steps = read_steps(path)
     assert np.array_equal(np.unique(steps.step), np.arange(kept))  # every step up to the cut, none lost
+
+
+def test_disks_recorder_on_a_full_disk_does_not_start(launch, small_disk):
+    fill(small_disk, leave=64 << 10)  # room for a little, not for the reserve that ends a bag cleanly
+    recorder = launch('recorder', {'output': str(small_disk / 'run')})
+    recorder.process.wait(timeout=30)
+    assert recorder.process.returncode == 2
+    line = one_line(recorder.output(), 'parameter output')
+    assert 'No space left on device (ENOSPC)' in line and 'the bag was not started' in line
+    assert not (small_disk / 'run').exists()
 
 
 @pytest.mark.parametrize('where', ['read-only', 'file as directory', 'proc'])
