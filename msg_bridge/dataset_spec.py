@@ -38,7 +38,7 @@ import numpy as np
 
 from msg_bridge import spec_limits as limits
 from msg_bridge.bag_mcap import gather
-from msg_bridge.errors import BagError, ConfigError
+from msg_bridge.errors import BagError, ConfigError, InvalidMessage
 from msg_bridge.spec_types import FLOATS, NUMERIC, STRINGS, FieldType, live_types, message_types
 from msg_bridge.spec_types import short_name as _short
 from msg_bridge.transitions import Transitions
@@ -252,7 +252,7 @@ def check_command(spec: Spec, cls: type) -> None:
 def _live_types(cls: type, topic: str) -> tuple[str, dict]:
     try:
         return live_types(cls)
-    except LookupError as error:
+    except InvalidMessage as error:
         raise BagError(f'{topic}: {error}') from None
 
 

@@ -45,9 +45,9 @@ from msg_bridge.contract import step_faults
 from msg_bridge.dataset_spec import check_command, fill_command, live_columns, live_widths, load_spec
 from msg_bridge.drops import DropCounter
 from msg_bridge.errors import BagError, ConfigError, InvalidMessage
+from msg_bridge.message_types import message_class
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
-from msg_bridge.spec_types import installed_message_class
 from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
 
 __all__ = ['SpecBridgeConfig', 'SpecBridgeNode', 'main']
@@ -113,12 +113,10 @@ class SpecBridgeNode(Node):
         for type_name in types:
             if (topic, type_name) in self.refused:
                 continue
-            cls = installed_message_class(type_name)
             try:
-                if cls is None:
-                    raise BagError(f'{type_name} is not an installed message interface')
+                cls = message_class(type_name)
                 return cls, check(cls)
-            except BagError as error:
+            except (InvalidMessage, BagError) as error:
                 self.refused.add((topic, type_name))
                 self.drops.drop(topic, 'type', f'not bridging {topic} as {type_name}: {error}')
         return None

@@ -8,24 +8,20 @@ that ``dataset_spec.resolve`` checks every path against: the ros2msg schemas a
 bag carries (parsed by mcap_ros2's vendored rosidl parser) and, for live
 messages, the rosidl class's own ``get_fields_and_field_types()``.
 
-A type name that comes from the ROS graph or a bag is data, not a module to
-import: ``installed_message_class`` takes only ``pkg/msg/Type`` and imports only
-a package that has a ``msg`` subpackage, so a name can never run another module.
-No ROS import here.
+The classes of nested types are found with ``message_types.message_class``,
+which imports only installed interface packages. No ROS import here.
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import re
-import sys
 from dataclasses import dataclass
-from pathlib import Path
+
+from msg_bridge.message_types import message_class
 
 __all__ = [
     'NUMERIC', 'STRINGS', 'FLOATS', 'FieldType', 'Definitions', 'short_name', 'parse_definitions',
-    'message_types', 'installed_message_class', 'live_types',
+    'message_types', 'live_types',
 ]
 
 NUMERIC = frozenset({
@@ -36,7 +32,6 @@ STRINGS = frozenset({'string', 'wstring'})
 FLOATS = frozenset({'float32', 'float64'})
 _DELIMITER = re.compile(r'^={3,}$', re.MULTILINE)
 _BUILTIN_TIME = 'int32 sec\nuint32 nanosec\n'
-_TYPE_NAME = re.compile(r'^([a-z][a-z0-9_]*)/msg/([A-Z][A-Za-z0-9]*)$')
 _LIVE_PRIMITIVES = {'double': 'float64', 'float': 'float32', 'boolean': 'bool', 'char': 'character'}
 """rclpy's names of the numeric primitives; its ``char`` is a one-letter str and ``octet`` a bytes, not numbers."""
 _LIVE_SEQUENCE = re.compile(r'^sequence<(.+?)(?:, (\d+))?>$')
@@ -102,39 +97,10 @@ def message_types(reader) -> dict[str, tuple[str, Definitions]]:
     return found
 
 
-def installed_message_class(type_name: str) -> type | None:
-    """The rosidl class of ``pkg/msg/Type``, or None when the name is not one or no such interface is installed.
-
-    Only a package with a ``msg`` subpackage is imported, and only its ``msg``
-    module: ``os/msg/system`` or ``antigravity/msg/X`` import nothing.
-    """
-    match = _TYPE_NAME.match(type_name) if isinstance(type_name, str) else None
-    if match is None:
-        return None
-    package, name = match.groups()
-    if f'{package}.msg' not in sys.modules and not _has_msg_subpackage(package):
-        return None
-    try:
-        module = importlib.import_module(f'{package}.msg')
-    except ImportError:
-        return None
-    found = getattr(module, name, None)
-    return found if isinstance(found, type) and type(found).__name__ == f'Metaclass_{name}' else None
-
-
-def _has_msg_subpackage(package: str) -> bool:
-    try:
-        spec = importlib.util.find_spec(package)  # a top-level name: found, not run
-    except (ImportError, ValueError):
-        return False
-    locations = spec.submodule_search_locations if spec is not None else None
-    return bool(locations) and any((Path(place) / 'msg' / '__init__.py').is_file() for place in locations)
-
-
 def live_types(cls: type) -> tuple[str, Definitions]:
     """(type name, definitions) of an installed rosidl message class and every type its fields use.
 
-    :raises LookupError: when a field's type is not an installed interface.
+    :raises InvalidMessage: when a field's type is not an installed interface.
     """
     package, name = cls.__module__.split('.')[0], cls.__name__
     definitions: Definitions = {}
@@ -147,10 +113,7 @@ def live_types(cls: type) -> tuple[str, Definitions]:
             if kind.base in definitions or kind.base in NUMERIC or kind.base in STRINGS or '/' not in kind.base:
                 continue
             nested_package, _, nested_name = kind.base.partition('/')
-            nested = installed_message_class(f'{nested_package}/msg/{nested_name}')
-            if nested is None:
-                raise LookupError(f'{key} uses {kind.base}, which is not an installed interface')
-            pending.append((kind.base, nested))
+            pending.append((kind.base, message_class(f'{nested_package}/msg/{nested_name}')))
     return f'{package}/msg/{name}', definitions
 
 

@@ -4,13 +4,12 @@ Every hostile spec runs through the real ``fitted_q train --spec`` in a child
 process (``bounded.run_command``), which must exit 2 with one line naming the
 spec key and the value, under 300 MB peak and 10 s. The live side is checked
 in-process: a path is followed on an rclpy message only when the class declares
-each of its fields, and a type name is imported only when it is an interface.
+each of its fields.
 """
 
 from __future__ import annotations
 
 import re
-import subprocess
 import sys
 
 import numpy as np
@@ -25,7 +24,6 @@ from std_msgs.msg import Float64, Float64MultiArray, Int32
 from msg_bridge.bag import Writer
 from msg_bridge.dataset_spec import check_command, live_observation, live_widths, parse_spec
 from msg_bridge.errors import BagError, ConfigError
-from msg_bridge.spec_types import installed_message_class
 
 START = 1_000_000_000_000
 SECOND = 1_000_000_000
@@ -79,7 +77,8 @@ BOMBS = {
     'alias bomb': (_billion_laughs(), r'not YAML \(anchors and aliases \(&, \*\) are not allowed'),
     'anchor': (yaml.safe_dump(_spec()) + 'extra: &x 1\n', r'anchors and aliases'),
     'oversized file': (yaml.safe_dump(_spec()) + '#' * (2 << 20) + '\n', r'the spec is larger than 1048576 bytes'),
-    'deep nesting': ('observation: ' + '[' * 50_000 + '\n', r'not YAML \(nested more than 32 levels deep'),
+    'deep nesting': ('observation: ' + '[' * 50_000 + '\n', r'not YAML \(.*(nesting depth|nested more than 32 levels)'),
+    'nesting under libyaml\'s limit': ('observation: ' + '[' * 100 + '\n', r'not YAML \(nested more than 32 levels'),
     'huge slice': (yaml.safe_dump(_spec(observation=['/arr.data[0:1000000000]'])),
                    r"observation\[0\]: '/arr.data\[0:1000000000\]': slice \[0:1000000000\] is wider than 4096"),
     'huge index': (yaml.safe_dump(_spec(observation=['/arr.data[' + '9' * 5000 + ']'])),
@@ -162,16 +161,6 @@ def test_live_short_sequence_is_an_error_not_a_shorter_observation():
     spec = parse_spec({**LIVE, 'fields': {}, 'observation': ['/arr.data[0:3]']})
     with pytest.raises(BagError, match=r'/arr.data\[0:3\]: the message at log time 0 ns has 1 values there'):
         live_observation(spec, {'/arr': Float64MultiArray(data=[1.0])})
-
-
-def test_installed_message_class_imports_only_interfaces():
-    assert installed_message_class('nav_msgs/msg/Odometry') is Odometry
-    code = ('import sys; from msg_bridge.spec_types import installed_message_class as find; '
-            "names = ['antigravity/msg/X', 'this/msg/Y', 'os/msg/Path', 'json/msg/A', 'std_msgs/msg/os', "
-            "'std_msgs/msg/Float64/x', 'std_msgs.msg.Float64', '../msg/Float64', 'std_msgs/srv/Empty']; "
-            'print([find(name) for name in names], "antigravity" in sys.modules, "this" in sys.modules)')
-    output = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=30)
-    assert output.stdout.split() == ['[None,'] + ['None,'] * 7 + ['None]', 'False', 'False'], output
 
 
 @pytest.mark.parametrize(('override', 'message'), [
