@@ -60,14 +60,15 @@ def stats(probe) -> dict:
     return json.loads(probe.call(Trigger, '/replay_buffer/stats', Trigger.Request()).message)
 
 
-def publishers(probe, depth: int = 100) -> dict:
+def publishers(probe, depth: int = 100, step_readers: int = 1) -> dict:
+    """The probe's publishers, once ``step_readers`` nodes read its steps and the replay node its requests."""
     node = probe.node
     made = {'step': node.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos(depth)),
             'request': node.create_publisher(Float64MultiArray, REPLAY_REQUEST_TOPIC, stream_qos(depth)),
             'batch': node.create_publisher(Float64MultiArray, REPLAY_BATCH_TOPIC, stream_qos(depth)),
             'info': node.create_publisher(String, ENV_INFO_TOPIC, latched_qos())}
-    probe.spin_until(lambda: made['step'].get_subscription_count() and made['request'].get_subscription_count(),
-                     20, 'the replay node to subscribe')
+    probe.spin_until(lambda: made['step'].get_subscription_count() >= step_readers
+                     and made['request'].get_subscription_count(), 20, 'the nodes to subscribe')
     return made
 
 
@@ -104,7 +105,7 @@ def test_replay_poison_steps_are_counted_not_stored_nor_persisted_and_the_learne
         'gamma': GAMMA, 'replay': True, 'replay_updates': 1, 'log_every': 100, 'alpha': 0.05,
     })
     learner.wait_for(r'steps=[1-9]\d{4} ', timeout=120)
-    topics = publishers(probe)
+    topics = publishers(probe, step_readers=2)  # the replay node and the learner
     poison = {  # each would pair with the reset row before it into a stored transition, were it not refused
         'action out of range': step(0, POISON_EPISODE, 1, 7.0, [[1.0]]),
         'obs outside the space': step(0, POISON_EPISODE, 1, 1.0, [[16.0]]),
@@ -123,6 +124,7 @@ def test_replay_poison_steps_are_counted_not_stored_nor_persisted_and_the_learne
     assert dropped['obs outside the space on /rl/step'] == 6 and dropped['action out of range on /rl/step'] == 3
     bad_batch = lake(4)
     bad_batch.action[2] = 9.0
+    probe.spin_until(lambda: topics['batch'].get_subscription_count(), 10, 'the learner to read replay batches')
     topics['batch'].publish(encode_replay_batch(ReplayBatch(1, 1, bad_batch, np.arange(4), np.ones(4))))
     learner.wait_for(r'dropped a replay batch: replay batch message: action in row 2 is \[9.0\]', timeout=20)
 
