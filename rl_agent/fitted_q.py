@@ -239,7 +239,7 @@ def train(dataset: Dataset, config: FittedQConfig, out: str | Path, *, progress:
     summary['sim'] = sim_evaluation(agent, dataset.info, config.gamma, episodes, config.seed)
     metadata = {
         **agent.metadata(), 'steps': len(dataset.data), 'bags': dataset.sources,
-        'env': dataclasses.asdict(dataset.info) if dataset.info else None,
+        **({'env': dataclasses.asdict(dataset.info)} if dataset.info else {}),  # absent when the bags name none
         'num_actions': dataset.num_actions, 'num_states': dataset.num_states,
         'history': [dataclasses.asdict(record) for record in result.history], 'summary': summary,
     }
