@@ -152,8 +152,9 @@ def test_replay_request_flood_of_one_client_is_capped_and_others_are_still_serve
         topics['step'].publish(step(3, 7, index, np.nan if index == 0 else 1.0, [[state]]))
     probe.spin_until(lambda: stats(probe).get('size') == 2, 10, 'two stored transitions')
     replies: list[tuple[int, int]] = []  # (client, rows) of each reply
-    probe.node.create_subscription(Float64MultiArray, REPLAY_BATCH_TOPIC, lambda msg: replies.append(
+    listener = probe.node.create_subscription(Float64MultiArray, REPLAY_BATCH_TOPIC, lambda msg: replies.append(
         (decode_replay_batch(msg, FROZEN_LAKE).client, len(decode_replay_batch(msg, FROZEN_LAKE)))), stream_qos(1000))
+    probe.spin_until(lambda: listener.get_publisher_count(), 10, 'the replay node to answer to the probe')
     started = time.monotonic()
     for request in range(flood):
         topics['request'].publish(encode_batch_request(BatchRequest(7, request, 4)))
