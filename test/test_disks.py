@@ -14,6 +14,7 @@ import re
 import subprocess
 import sys
 import textwrap
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -22,7 +23,7 @@ import pytest
 from launch import executable, wait_until
 from rosbags.rosbag2 import Reader as RosbagsReader
 
-from msg_bridge.bag import Reader, read_steps
+from msg_bridge.bag import BagWarning, Reader, read_steps
 from msg_bridge.bag_metadata import METADATA_FILE
 from msg_bridge.bag_writer import RESERVE_FILE, Writer
 from msg_bridge.contract import EnvInfo, StepBatch
@@ -76,10 +77,15 @@ def fill(disk: Path, leave: int = 0) -> Path:
 
 
 def bag_counts(path: Path) -> tuple[int, int, int, list[bytes]]:
-    """(metadata.yaml's count, messages our reader reads, messages rosbags reads, their data in order)."""
-    with Reader(path) as reader:
-        stated = reader.metadata().message_count
-        data = [message.data for message in reader.messages()]
+    """(metadata.yaml's count, messages our reader reads, messages rosbags reads, their data in order).
+
+    A bag closed on a full disk is a complete bag: our reader warns of nothing in it.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter('error', BagWarning)
+        with Reader(path) as reader:
+            stated = reader.metadata().message_count
+            data = [message.data for message in reader.messages()]
     with RosbagsReader(path) as rosbags:
         seen = sum(1 for _ in rosbags.messages())
     return stated, len(data), seen, data
@@ -321,8 +327,8 @@ def test_disks_replay_unwritable_persist_path_exits_2_at_start_up(launch, read_o
     assert str(read_only / 'replay.npz') in line and 'Read-only file system (EROFS)' in line
 
 
-@pytest.mark.xfail(strict=True, reason='fitted_q train does not check --out at start-up yet: it fits, then '
-                   'fails on mkdir with a traceback (rl_agent/fitted_q.py, the lead\'s side)')
+@pytest.mark.xfail(strict=True, reason='fitted_q train does not check --out at start-up yet: it loads the bags, '
+                   'then out.mkdir raises OSError, a traceback and exit 1 (rl_agent/fitted_q.py, the lead\'s side)')
 def test_disks_fitted_q_train_unwritable_out_exits_2_before_fitting(read_only):
     out = read_only / 'fit'
     done = subprocess.run([executable('fitted_q'), 'train', str(SHIPPED / 'frozenlake_random'), '--out', str(out),
