@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import re
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -136,3 +139,63 @@ def test_session_drops_stale_and_duplicate_actions_and_steps_in_lockstep():
     assert batch.action[:, 0].tolist() == [RIGHT, RIGHT]
     assert session.offer(answer([0, 1], 0, 0)) is None  # step 0 answered again after the move: duplicate
     assert session.stats.duplicate_actions == 3 and session.stats.stale_actions == 1
+
+
+@pytest.mark.parametrize('name,options,match', [
+    ('', {}, r"env '': empty, use one of hallway, gridworld"),
+    ('nope', {}, r"env 'nope': unknown, use hallway, gridworld, a bandit or a registered Gymnasium id"),
+    ('FrozenLake', {}, r'did you mean FrozenLake-v1'),
+    ('gridworld', {'map': 'nope'}, r"gridworld map 'nope': unknown, use one of \['cliff', 'corridor', 'rooms'\]"),
+    ('gridworld', {'map': 5}, r'grid map 5: expected a map name or a list of rows'),
+    ('gridworld', {'map': ['S' * 300] * 300}, r'grid map of 300 x 300 cells: at most 65536 cells'),
+    ('gridworld', {'walls': 1}, r"gridworld options \['walls'\]: unknown, allowed are map, slip"),
+    ('gridworld', {'slip': 'x'}, r"grid slip = 'x': expected a finite number"),
+    ('gridworld', {'goal_reward': float('nan')}, r'grid goal_reward = nan: expected a finite number'),
+    ('FrozenLake-v1', {'map_name': '9x9'}, r"env 'FrozenLake-v1': options \{'map_name': '9x9'\} refused \(KeyError"),
+    ('FrozenLake-v1', {'desc': 5}, r"env 'FrozenLake-v1': options \{'desc': 5\} refused \(ValueError"),
+    ('gaussian_bandit', {'num_arms': 10**9}, r'num_arms = 1000000000: expected a positive int up to 10000'),
+    ('gaussian_bandit', {'noise': float('inf')}, r'noise = inf: expected a positive float'),
+    ('bernoulli_bandit', {'means': [float('nan'), 0.5]}, r'means = \[nan, 0.5\]: expected a list of 2 to 10000'),
+])
+def test_a_bad_env_name_or_option_is_one_config_error_line(name, options, match):
+    with pytest.raises(ConfigError, match=match) as error:
+        make_env(name, 2, options=options)
+    assert '\n' not in str(error.value) and len(str(error.value)) < 400
+
+
+def test_a_bandit_too_large_to_allocate_is_refused():
+    with pytest.raises(ConfigError, match=r'1000000 envs of 10000 arm parameters each are more than'):
+        make_env('gaussian_bandit', 1_000_000, options={'num_arms': 10_000})
+
+
+def test_an_env_name_never_imports_a_module():
+    assert 'this' not in sys.modules  # `import this` prints the Zen of Python: a module no test imports
+    with pytest.raises(ConfigError, match="env 'this:Zen-v0': unknown"):
+        make_env('this:Zen-v0')
+    assert 'this' not in sys.modules
+
+
+@pytest.mark.parametrize('parameters,match', [
+    ({'env': "''"}, r"env '': empty"),
+    ({'env': 'gridworld', 'env_options': "'{map: nope}'"}, r"gridworld map 'nope': unknown"),
+    ({'env': 'FrozenLake-v1', 'env_options': "'{map_name: 9x9}'"}, r'refused \(KeyError'),
+    ({'env': 'this:Zen-v0'}, r"env 'this:Zen-v0': unknown"),
+])
+def test_env_sim_exits_2_with_one_line_for_a_bad_env(launch, parameters, match):
+    node = launch('env_sim', parameters)
+    node.process.wait(timeout=30)
+    output = node.output()
+    errors = [line for line in output.splitlines() if line.startswith('error: ')]
+    assert node.process.returncode == 2 and 'Traceback' not in output, output
+    assert len(errors) == 1 and re.search(match, errors[0]), output
+    assert 'Zen of Python' not in output
+
+
+@pytest.mark.xfail(strict=True, reason='rclpy.init refuses `-p env:=` with an RCLError before run_node catches '
+                                       'anything: run_node (msg_bridge/node_main.py) must turn it into one line')
+def test_env_sim_exits_2_with_one_line_for_an_empty_parameter_value(launch):
+    node = launch('env_sim', {'env': ''})
+    node.process.wait(timeout=30)
+    output = node.output()
+    assert node.process.returncode == 2 and 'Traceback' not in output, output
+    assert len([line for line in output.splitlines() if line.startswith('error: ')]) == 1, output
