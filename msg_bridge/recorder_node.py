@@ -164,20 +164,22 @@ class RecorderNode(Node):
 
     def take_env_info(self, data: bytes) -> None:
         """Learn the env ranges the step rows must fall in, from the env_info being recorded."""
+        text = 'recorded, but not used'
         try:
             info = decode_env_info(deserialize_message(data, String))
+            if self.info is not None and not self.info.same_problem(info):
+                self.drops.drop(ENV_INFO_TOPIC, 'env_info of another env',
+                                f'{text}: env_info of {info.env!r} while recording {self.info.env!r}')
+                return
+            added = self.envs.add(info)  # refuses past a cap on env nodes
         except InvalidMessage as error:
-            self.drops.drop(ENV_INFO_TOPIC, error.kind, f'recorded, but not used: {error}')
+            self.drops.drop(ENV_INFO_TOPIC, error.kind, f'{text}: {error}')
             return
         except RuntimeError as error:
-            self.drops.drop(ENV_INFO_TOPIC, 'not CDR', f'recorded, but not used: env_info message ({error})')
-            return
-        if self.info is not None and not self.info.same_problem(info):
-            self.drops.drop(ENV_INFO_TOPIC, 'env_info of another env',
-                            f'recorded, but not used: env_info of {info.env!r} while recording {self.info.env!r}')
+            self.drops.drop(ENV_INFO_TOPIC, 'not CDR', f'{text}: env_info message ({error})')
             return
         self.info = self.info or info
-        if self.envs.add(info):
+        if added:
             self.get_logger().info(f'counting gaps of step rows in envs {self.envs} of {info.env!r}')
 
     def flush(self) -> None:
