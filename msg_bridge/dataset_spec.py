@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import ast
 import re
+import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -706,7 +707,11 @@ def _decoded_columns(records: np.ndarray, starts: np.ndarray, sizes: np.ndarray,
     getters = {name: _getter(path) for name, (path, _) in paths.items()}
     values: dict[str, list] = {name: [] for name in paths}
     for start, size, log_time in zip(starts.tolist(), sizes.tolist(), log_times.tolist()):
-        decoded = decode(records[start:start + size].tobytes())
+        try:
+            decoded = decode(records[start:start + size].tobytes())
+        except (struct.error, ValueError, IndexError, RecursionError) as error:
+            raise BagError(f'{reader.path}: {topic}: the message at log time {log_time} ns does not decode '
+                           f'as its schema says ({str(error)[:200]})') from None
         for name, (path, width) in paths.items():
             values[name].append(_numbers(getters[name], decoded, width, path, log_time))
     return {name: np.array(values[name], dtype=np.float64).reshape(-1, paths[name][1]) for name in paths}
@@ -752,10 +757,16 @@ class _Walker:
         self.lengths.append(position)
         return int.from_bytes(self.data[position:position + 4], 'little'), position + 4
 
+    def within(self, end: int) -> int:
+        """``end``, if the message holds that many bytes: a count or size read from it can claim any number."""
+        if end > len(self.data):
+            raise _Unsupported
+        return end
+
     def message(self, type_name: str, position: int, key: tuple) -> int:
         fields = self.definitions[type_name]
         if not fields:
-            return position + 1  # the uint8 ROS 2 gives an empty message
+            return self.within(position + 1)  # the uint8 ROS 2 gives an empty message
         for name, kind in fields.items():
             position = self.field(kind, position, (*key, name))
         return position
@@ -764,11 +775,12 @@ class _Walker:
         if not kind.array:
             return self.value(kind.base, position, key)
         count, position = (kind.size, position) if kind.array == 'fixed' else self.length(position)
+        self.within(count)  # every element takes a byte at least
         if kind.base in _SIZES:
             size = _SIZES[kind.base]
             position = self.align(position, size) if count else position
             self.leaves[key] = (position, kind.base, count)
-            return position + size * count
+            return self.within(position + size * count)
         for index in range(count):
             position = self.value(kind.base, position, (*key, index))
         return position
@@ -777,10 +789,10 @@ class _Walker:
         if base in _SIZES:
             position = self.align(position, _SIZES[base])
             self.leaves[key] = (position, base, None)
-            return position + _SIZES[base]
+            return self.within(position + _SIZES[base])
         if base == 'string':
             size, position = self.length(position)
-            return position + size
+            return self.within(position + size)
         if base in STRINGS:
             raise _Unsupported
         return self.message(base, position, key)
@@ -820,7 +832,10 @@ def _cdr_columns(records: np.ndarray, starts: np.ndarray, sizes: np.ndarray, log
         if data[:2] != _CDR_LE:
             raise _Unsupported
         walker = _Walker(data, definitions)
-        walker.message(_short(type_name), 4, ())
+        try:
+            walker.message(_short(type_name), 4, ())
+        except RecursionError:  # a schema whose type contains itself
+            raise _Unsupported from None
         leaves = {name: _leaf(walker, path, width, int(log_times[first])) for name, (path, width) in paths.items()}
         if layouts < SHARED_LAYOUTS:
             match = sizes[pending] == sizes[first]

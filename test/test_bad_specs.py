@@ -10,6 +10,7 @@ each of its fields.
 from __future__ import annotations
 
 import re
+import struct
 import sys
 
 import numpy as np
@@ -17,6 +18,7 @@ import pytest
 import yaml
 from bounded import run_command
 from geometry_msgs.msg import Twist
+from mcap.writer import Writer as McapWriter
 from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, Float64MultiArray, Int32
@@ -106,19 +108,55 @@ BOMBS = {
 }
 
 
+def _one_line_error(bag, spec, tmp_path, message: str, starts: str) -> None:
+    """``fitted_q train --spec`` exits 2 with one line that matches, bounded, and writes nothing."""
+    result = run_command([sys.executable, '-m', 'rl_agent.fitted_q', 'train', str(bag), '--spec', str(spec),
+                          '--out', str(tmp_path / 'out'), '--no-progress'], timeout=SECONDS)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2, result
+    assert len(lines) == 1 and lines[0].startswith(f'fitted_q: error: {starts}'), result.stderr[-2000:]
+    assert re.search(message, lines[0]), lines[0]
+    assert result.peak_mb < PEAK_MB and result.seconds < SECONDS, (result.peak_mb, result.seconds)
+    assert not (tmp_path / 'out').exists()
+
+
 @pytest.mark.parametrize('name', list(BOMBS))
 def test_bad_spec_one_line_from_fitted_q_bounded(robot_bag, tmp_path, name):
     text, message = BOMBS[name]
     spec = tmp_path / 'spec.yaml'
     spec.write_text(text)
-    result = run_command([sys.executable, '-m', 'rl_agent.fitted_q', 'train', str(robot_bag), '--spec', str(spec),
-                          '--out', str(tmp_path / 'out'), '--no-progress'], timeout=SECONDS)
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode == 2, result
-    assert len(lines) == 1 and lines[0].startswith(f'fitted_q: error: {spec}: '), result.stderr[-2000:]
-    assert re.search(message, lines[0]), lines[0]
-    assert result.peak_mb < PEAK_MB and result.seconds < SECONDS, (result.peak_mb, result.seconds)
-    assert not (tmp_path / 'out').exists()
+    _one_line_error(robot_bag, spec, tmp_path, message, f'{spec}: ')
+
+
+INNER = '=' * 80 + '\nMSG: evil_msgs/Inner\nfloat64 a\n'
+SCHEMA_BOMBS = {
+    'fixed array of 10**8 messages': ('Inner[100000000] items\nfloat64 x\n' + INNER, struct.pack('<d', 1.0)),
+    'sequence length 2**32 - 16': ('Inner[] items\nfloat64 x\n' + INNER, struct.pack('<Id', 0xFFFFFFF0, 1.0)),
+    'message shorter than its fields': ('float64 x\nfloat64 y\n', b'\x01\x02\x03'),
+}
+
+
+@pytest.mark.parametrize('name', list(SCHEMA_BOMBS))
+def test_bad_bag_schema_against_a_spec_one_line_bounded(tmp_path, name):
+    """A bag's own schema and bytes may claim counts the message does not hold: the walk stops at its end."""
+    schema, payload = SCHEMA_BOMBS[name]
+    bag = tmp_path / 'evil.mcap'
+    with open(bag, 'wb') as stream:
+        writer = McapWriter(stream)
+        writer.start('ros2', 'test')
+        evil = writer.register_channel('/big', 'cdr', writer.register_schema('evil_msgs/msg/Big', 'ros2msg',
+                                                                             schema.encode()))
+        command = writer.register_channel('/cmd', 'cdr', writer.register_schema('std_msgs/msg/Float64', 'ros2msg',
+                                                                                b'float64 data\n'))
+        for i in range(3):
+            writer.add_message(evil, START + i * SECOND, b'\x00\x01\x00\x00' + payload, START + i * SECOND)
+            writer.add_message(command, START + i * SECOND + 1, serialize_message(Float64()), START + i * SECOND + 1)
+        writer.finish()
+    spec = tmp_path / 'spec.yaml'
+    spec.write_text(yaml.safe_dump(_spec(observation=['/big.x'], action={'field': '/cmd.data', 'bins': [0, 1]},
+                                         reward={'expression': '0'}, sampling={'per_action': True})))
+    _one_line_error(bag, spec, tmp_path, r'the message at log time 1000000000000 ns does not decode as its schema',
+                    f'{bag}: /big: ')
 
 
 def test_bad_spec_a_period_the_bag_supports_still_trains(robot_bag, tmp_path):
