@@ -71,7 +71,7 @@ from msg_bridge.topics import (
 )
 from msg_bridge.transitions import TransitionBuilder, Transitions
 from rl_agent.replay_file import read_replay
-from rl_agent.replay_store import ReplayStore
+from rl_agent.replay_store import ReplayStore, record_layout
 from rl_agent.request_limiter import RequestLimiter
 
 __all__ = ['ReplayConfig', 'ReplayNode', 'ReplayClient', 'MAX_BATCH_SIZE', 'MAX_BATCH_BYTES', 'max_batch_size',
@@ -81,6 +81,8 @@ MAX_BATCH_SIZE = 65_536
 MAX_BATCH_BYTES = 4 << 20
 """Largest reply: a request for more rows than fit (for the env's widths) is refused. The batch publisher
 keeps up to ``qos_depth`` replies for a slow subscriber, so this bounds that history too (400 MB at 100)."""
+MAX_STORE_BYTES = 8 << 30
+"""Largest store: an env whose widths would make ``capacity`` slots larger is not stored from (one warning)."""
 MAX_ENV_NODES = 256
 """Env nodes (index ranges) of one problem stored from; an env_info beyond them is dropped."""
 
@@ -152,7 +154,12 @@ class ReplayNode(Node):
         except InvalidMessage as error:
             self.drops.drop(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
             return
-        if self.info is None:
+        store_bytes = self.config.capacity * record_layout(info.observation_size, info.action_size).itemsize
+        if self.info is None and store_bytes > MAX_STORE_BYTES:
+            self.drops.drop(ENV_INFO_TOPIC, 'store too large', f'ignored an env description: capacity '
+                            f'{self.config.capacity} of obs[{info.observation_size}] action[{info.action_size}] '
+                            f'would take {store_bytes / 2**30:.1f} GiB, more than {MAX_STORE_BYTES >> 30}')
+        elif self.info is None:
             self.start(info)
         elif not info.same_problem(self.info):
             self.drops.drop(ENV_INFO_TOPIC, 'another problem', f'ignored an env node serving another problem: '

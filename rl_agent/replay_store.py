@@ -37,7 +37,7 @@ from msg_bridge.transitions import Transitions
 from rl_agent.replay_file import COLUMNS, REPLAY_FORMAT_VERSION, ReplayFile, read_replay, write_replay
 from rl_agent.sum_tree import SumTree
 
-__all__ = ['ReplayStore', 'SampledBatch', 'REPLAY_FORMAT_VERSION']
+__all__ = ['ReplayStore', 'SampledBatch', 'REPLAY_FORMAT_VERSION', 'record_layout']
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,16 @@ class SampledBatch:
     transitions: Transitions
     indices: np.ndarray
     weights: np.ndarray
+
+
+def record_layout(observation_size: int, action_size: int) -> np.dtype:
+    """The packed record of one slot: a store of capacity C holds C times its ``itemsize`` bytes."""
+    obs, act = (observation_size,), (action_size,)
+    return np.dtype([
+        ('observation', np.float64, obs), ('action', np.float64, act), ('reward', np.float64),
+        ('next_observation', np.float64, obs), ('terminated', np.bool_), ('truncated', np.bool_),
+        ('env_index', np.int64), ('episode', np.int64),
+    ])
 
 
 class ReplayStore:
@@ -102,13 +112,7 @@ class ReplayStore:
         observations) instead of eight separate arrays, which is what bounds
         sampling speed once the window no longer fits in the cache.
         """
-        obs, act = (self.observation_size,), (self.action_size,)
-        layout = np.dtype([
-            ('observation', np.float64, obs), ('action', np.float64, act), ('reward', np.float64),
-            ('next_observation', np.float64, obs), ('terminated', np.bool_), ('truncated', np.bool_),
-            ('env_index', np.int64), ('episode', np.int64),
-        ])
-        self.records = np.zeros(self.capacity, dtype=layout)
+        self.records = np.zeros(self.capacity, dtype=record_layout(self.observation_size, self.action_size))
         self.columns = {name: self.records[name] for name in COLUMNS}
 
     def __len__(self) -> int:

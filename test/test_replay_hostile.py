@@ -206,6 +206,20 @@ def test_replay_env_indices_near_2_52_cost_nothing_and_outside_ones_are_dropped(
     assert replay.process.poll() is None and peak < 400
 
 
+def test_replay_env_too_wide_for_the_capacity_is_not_stored_from_and_the_next_env_is(launch, probe):
+    replay = launch('replay_buffer', {'capacity': 1000})
+    topics = publishers(probe)
+    probe.spin_until(lambda: topics['info'].get_subscription_count(), 10, 'the replay node to read env_info')
+    wide = EnvInfo('wide', num_envs=1, observation_size=1 << 20)  # 1000 slots of 16 MiB
+    topics['info'].publish(encode_env_info(wide))
+    replay.wait_for(r'ignored an env description: capacity 1000 of obs\[1048576\] action\[1\] would take '
+                    r'15.6 GiB, more than 8', timeout=10)
+    topics['info'].publish(encode_env_info(FROZEN_LAKE))
+    replay.wait_for(r"storing transitions with obs\[1\] action\[1\] of 'FrozenLake-v1'", timeout=10)
+    assert stats(probe)['dropped'] == {'store too large on /rl/env_info': 1}
+    assert vm_peak_mb(replay.process.pid) < 400
+
+
 def test_replay_node_loads_a_poisoned_file_without_its_rows_outside_the_env(launch, probe, tmp_path):
     moves = lake(20)
     moves.action[[2, 5, 11]] = 7.0
