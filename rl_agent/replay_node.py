@@ -100,7 +100,8 @@ class ReplayConfig:
     capacity: int = option(1000, 'transitions kept; the oldest fall out', low=1, high=100_000_000)
     batch_size: int = option(32, 'mini-batch size for a request that asks for 0', low=1, high=MAX_BATCH_SIZE)
     seed: int = option(0, 'seed of the sampling generator', low=0)
-    persist_path: str = option('', 'replay file (.npz): loaded on start, written on shutdown; empty: none')
+    persist_path: str = option('', 'replay file (.npz): read on start, loaded once the env is announced, '
+                               'written on shutdown; empty: none')
     persist_every: int = option(0, 'also write the file every this many added transitions (0: on shutdown)',
                                 low=0)
     qos_depth: int = option(100, 'history depth of the step, request and batch topics', low=1, high=100_000)
@@ -179,6 +180,8 @@ class ReplayNode(Node):
         self.batch_cap = max_batch_size(info)
         if self.file is not None:
             self.restore(info)
+        if self.refused:
+            return
         self.builder = TransitionBuilder(info.action_size)
         self.get_logger().info(f'storing transitions with obs[{info.observation_size}] action[{info.action_size}] '
                                f'of {info.env!r} envs {self.envs}')
