@@ -61,7 +61,8 @@ from msg_bridge.topics import (
 
 __all__ = [
     'Hostile', 'multiarray', 'hostile_steps', 'hostile_actions', 'hostile_env_infos', 'hostile_ground_truth',
-    'hostile_requests', 'request_flood', 'poisoned_batches', 'hostile_robot_messages', 'FAR_ENV_INDEX',
+    'hostile_requests', 'request_flood', 'poisoned_batches', 'hostile_robot_messages', 'addressed',
+    'FAR_ENV_INDEX',
 ]
 
 NAN, INF = float('nan'), float('inf')
@@ -293,8 +294,22 @@ def request_flood(client: int, count: int, batch_size: int = 65_536) -> list[Hos
                     f'flood request {number} of client {client}') for number in range(1, count + 1)]
 
 
+def addressed(batch: Hostile, client: int, request: int) -> Hostile:
+    """A copy of a drawn replay batch that answers ``(client, request)``, a request seen only after the draw.
+
+    The address is set after drawing so that what hypothesis draws never depends on the traffic.
+    """
+    msg = Float64MultiArray(layout=batch.msg.layout, data=array.array('d', batch.msg.data))
+    dims = msg.layout.dim
+    width = dims[1].size if len(dims) == 2 else 0
+    if width >= 2:
+        rows = np.frombuffer(msg.data, dtype=np.float64)[: len(msg.data) // width * width].reshape(-1, width)
+        rows[:, 0], rows[:, 1] = client, request  # a view: the message's own buffer
+    return Hostile(batch.topic, msg, batch.why)
+
+
 @st.composite
-def poisoned_batches(draw, info: EnvInfo, client: int, request: int) -> Hostile:
+def poisoned_batches(draw, info: EnvInfo, client: int = 1, request: int = 1) -> Hostile:
     """A replay batch answering (client, request) whose transitions are poisoned, or whose layout is broken."""
     count = draw(st.integers(1, 4))
     action, obs = info.action_size, info.observation_size

@@ -29,12 +29,14 @@ import pytest
 from fuzz_messages import (
     FAR_ENV_INDEX,
     Hostile,
+    addressed,
     hostile_actions,
     hostile_env_infos,
     hostile_ground_truth,
     hostile_requests,
     hostile_robot_messages,
     hostile_steps,
+    multiarray,
     poisoned_batches,
     request_flood,
 )
@@ -64,7 +66,7 @@ from msg_bridge.codec import (
     encode_env_info,
     encode_step,
 )
-from msg_bridge.contract import EnvInfo, EnvRanges, RowFaults
+from msg_bridge.contract import TRANSITION_ROW_LABEL, EnvInfo, EnvRanges, RowFaults, replay_batch_columns_label
 from msg_bridge.errors import InvalidMessage
 from msg_bridge.topics import (
     ACTION_TOPIC,
@@ -77,7 +79,7 @@ from msg_bridge.topics import (
     stream_qos,
 )
 from rl_agent.policy_file import load_arrays
-from rl_agent.replay_node import MAX_BATCH_SIZE
+from rl_agent.replay_node import max_batch_size
 
 EXAMPLES = int(os.environ.get('FUZZ_EXAMPLES', '6'))
 BURST = 12
@@ -86,6 +88,9 @@ SPEC = Path(__file__).parent.parent / 'examples' / 'robot_spec.yaml'
 GAMMA = 0.99
 FROZEN_LAKE = EnvInfo(env='FrozenLake-v1', num_envs=4, observation_size=1, num_actions=4, num_states=16,
                       max_episode_steps=100, seed=0)
+REPLAY_EXTRA_KINDS = {'request over the rate', 'request of one client too many', 'another problem',
+                      'too many env nodes', 'before env_info'}
+"""What a replay node counts beyond the contract: its rate limit, and env descriptions it cannot serve."""
 SUMMARY = re.compile(r'(\d+) (.+?) on (/[\w/]+)(?:, |$)')
 
 
@@ -98,10 +103,11 @@ def fuzz(test: Callable) -> Callable:
 class Traffic:
     """The probe's publishers and subscriptions, and what the contract says about every hostile message sent."""
 
-    def __init__(self, probe, topics: dict[str, type]) -> None:
+    def __init__(self, probe, topics: dict[str, type], nodes: list) -> None:
         self.probe = probe
+        self.nodes = nodes
         node = probe.node
-        self.publishers = {topic: node.create_publisher(kind, topic, latched_qos() if topic == ENV_INFO_TOPIC
+        self.publishers = {topic: node.create_publisher(kind, topic, deep_latched_qos() if topic == ENV_INFO_TOPIC
                                                         else stream_qos(1000)) for topic, kind in topics.items()}
         self.received: dict[str, list] = {}
         self.subscriptions: dict[str, object] = {}
@@ -111,8 +117,8 @@ class Traffic:
 
     def listen(self, topic: str, kind: type = Float64MultiArray) -> list:
         messages = self.received.setdefault(topic, [])
-        self.subscriptions[topic] = self.probe.node.create_subscription(kind, topic, messages.append,
-                                                                        stream_qos(1000))
+        qos = latched_qos() if topic == ENV_INFO_TOPIC else stream_qos(1000)
+        self.subscriptions[topic] = self.probe.node.create_subscription(kind, topic, messages.append, qos)
         return messages
 
     def wait_subscribed(self, topics) -> None:
@@ -137,7 +143,19 @@ class Traffic:
         try:
             self.probe.spin_until(condition, WAIT, what)
         except TimeoutError as error:
-            raise AssertionError(f'{error}, after the burst {recent}') from None
+            states = '\n'.join(f'{node.command[0]} (exit {node.process.poll()}):\n{node.output()[-2000:]}'
+                               for node in self.nodes)
+            raise AssertionError(f'{error}, after the burst {recent}\n{states}') from None
+
+
+def deep_latched_qos():
+    """Transient local as the env description is, but a history of 1000: the sender keeps a whole burst.
+
+    The receiving node keeps only the newest (depth 1), so some of a burst may never reach its callback.
+    """
+    qos = latched_qos()
+    qos.depth = 1000
+    return qos
 
 
 def faults_of(check: Callable, msg) -> Counter[str]:
@@ -149,31 +167,37 @@ def faults_of(check: Callable, msg) -> Counter[str]:
     return Counter(result.counts) if isinstance(result, RowFaults) else Counter()
 
 
-def reported_drops(log: str) -> Counter[tuple[str, str]]:
+def reported_drops(log: str, prefix: str = 'dropped: ') -> Counter[tuple[str, str]]:
     """The last ``dropped: ...`` summary of a node's log, by (topic, kind)."""
-    lines = [line.split('dropped: ', 1)[1] for line in log.splitlines() if 'dropped: ' in line]
-    assert lines, f"no 'dropped:' summary in the log:\n{log[-3000:]}"
+    lines = [line.split(prefix, 1)[1] for line in log.splitlines() if prefix in line]
+    assert lines, f"no {prefix!r} summary in the log:\n{log[-3000:]}"
     return Counter({(topic, kind): int(count) for count, kind, topic in SUMMARY.findall(lines[-1])})
 
 
 def check_stopped_cleanly(node, expected: Counter, extra_kinds: set[str] = frozenset(),
-                          lenient_topics: set[str] = frozenset()) -> Counter:
+                          lenient_topics: set[str] = frozenset(), prefix: str = 'dropped: ') -> Counter:
     """SIGINT: exit 0, no traceback, and drops reported by kind as the contract predicts, one warning each.
+
+    The env description is latched at depth 1, so a node may never see some of a burst of them: on
+    ``ENV_INFO_TOPIC`` each kind is counted at most as often as it was sent.
 
     :param extra_kinds: kinds the node may count beyond the contract's (stale, duplicate, over the rate).
     :param lenient_topics: topics whose predicted kinds must appear, at any count.
+    :param prefix: what starts the node's summary of what it dropped.
     """
     assert node.process.poll() is None, f'{node.command[0]} died:\n{node.output()[-3000:]}'
     node.interrupt(timeout=5.0)
     log = node.output()
     assert node.process.returncode == 0, log[-3000:]
     assert 'Traceback' not in log, log[-5000:]
-    reported = reported_drops(log)
+    reported = reported_drops(log, prefix)
     for key, count in expected.items():
-        if key[0] in lenient_topics:
-            assert reported[key] > 0, (key, reported)
+        if key[0] == ENV_INFO_TOPIC:
+            assert reported[key] <= count, (key, count, reported)
+        elif key[0] in lenient_topics:
+            assert reported[key] > 0, (key, reported, log[-3000:])
         else:
-            assert reported[key] == count, (key, count, reported)
+            assert reported[key] == count, (key, count, reported, log[-3000:])
     unexplained = {key for key in reported if key not in expected and key[1] not in extra_kinds
                    and key[0] not in lenient_topics}
     assert not unexplained, (unexplained, reported)
@@ -189,6 +213,24 @@ def step_message(info: EnvInfo, episode: np.ndarray, step: int, observation: np.
         np.arange(info.first_env_index, info.env_limit), episode, np.full(count, step), np.zeros(count),
         np.zeros(count, bool), np.zeros(count, bool), action, observation.reshape(count, 1).astype(float),
     ))
+
+
+def answer_pending(item: Hostile, pending: list[BatchRequest], number: int) -> Hostile:
+    """A drawn replay batch made to answer one of the learner's pending requests; other messages as drawn."""
+    if item.topic != REPLAY_BATCH_TOPIC or not pending:
+        return item
+    request = pending[number % len(pending)]
+    return addressed(item, request.client, request.request)
+
+
+def space_poison(info: EnvInfo, number: int) -> Hostile:
+    """A replay batch of finite numbers whose action or state lies outside the env's spaces."""
+    column, value = [(9, info.num_actions), (9, -1.0), (9, 0.5), (10, info.num_states), (10, -1.0), (10, 2.5),
+                     (11, info.num_states)][number % 7]
+    row = np.zeros((1, 12))
+    row[0, 3], row[0, 5], row[0, column] = 1.0, 7.0, value
+    return Hostile(REPLAY_BATCH_TOPIC, multiarray(row, replay_batch_columns_label(1, 1), TRANSITION_ROW_LABEL),
+                   f'transition with column {column} = {value}')
 
 
 def env_checks(info: EnvInfo, envs: EnvRanges) -> dict[str, Callable]:
@@ -211,7 +253,7 @@ def far_ranges(info: EnvInfo) -> EnvRanges:
 
 def test_env_sim_takes_hostile_actions_and_still_steps(launch, probe):
     env = launch('env_sim', {'env': 'FrozenLake-v1', 'num_envs': 4, 'resend_period': 3600.0})
-    traffic = Traffic(probe, {ACTION_TOPIC: Float64MultiArray})
+    traffic = Traffic(probe, {ACTION_TOPIC: Float64MultiArray}, [env])
     steps, infos = traffic.listen(STEP_TOPIC), traffic.listen(ENV_INFO_TOPIC, String)
     traffic.wait_subscribed([ACTION_TOPIC])
     traffic.wait(lambda: steps and infos, 'the first step and the env description')
@@ -238,7 +280,7 @@ def test_learner_takes_hostile_steps_env_infos_ground_truth_and_replay_batches(l
     learner = launch('learner', {'log_every': 10**6, 'replay': True, 'replay_updates': 2})
     topics = {STEP_TOPIC: Float64MultiArray, ENV_INFO_TOPIC: String, GROUND_TRUTH_TOPIC: Float64MultiArray,
               REPLAY_BATCH_TOPIC: Float64MultiArray}
-    traffic = Traffic(probe, topics)
+    traffic = Traffic(probe, topics, [learner])
     actions, requests = traffic.listen(ACTION_TOPIC), traffic.listen(REPLAY_REQUEST_TOPIC)
     traffic.wait_subscribed(topics)
     traffic.wait(lambda: traffic.subscriptions[REPLAY_REQUEST_TOPIC].get_publisher_count(), 'the replay client')
@@ -264,26 +306,30 @@ def test_learner_takes_hostile_steps_env_infos_ground_truth_and_replay_batches(l
     def burst(data):
         pending = [decode_batch_request(msg) for msg in requests[-4:]]
         hostile = st.one_of(hostile_steps(info), hostile_env_infos(info), hostile_ground_truth(),
-                            *(poisoned_batches(info, request.client, request.request) for request in pending))
-        traffic.hostile(data.draw(st.lists(hostile, max_size=BURST)), predict)
+                            poisoned_batches(info))
+        messages = data.draw(st.lists(hostile, max_size=BURST))
+        sent = [answer_pending(item, pending, number) for number, item in enumerate(messages)]
+        if pending:  # and always one poison only the env description can catch, for a request in flight
+            sent.append(addressed(space_poison(info, step[0]), pending[-1].client, pending[-1].request))
+        traffic.hostile(sent, predict)
         sentinel()
 
     burst()
-    check_stopped_cleanly(learner, traffic.expected, lenient_topics={REPLAY_BATCH_TOPIC, ENV_INFO_TOPIC})
+    check_stopped_cleanly(learner, traffic.expected, lenient_topics={REPLAY_BATCH_TOPIC})
 
 
 def test_replay_buffer_takes_hostile_steps_and_requests_and_serves_only_clean_transitions(launch, probe):
     replay = launch('replay_buffer', {'capacity': 1000})
     topics = {STEP_TOPIC: Float64MultiArray, REPLAY_REQUEST_TOPIC: Float64MultiArray, ENV_INFO_TOPIC: String}
-    traffic = Traffic(probe, topics)
+    traffic = Traffic(probe, topics, [replay])
     batches = traffic.listen(REPLAY_BATCH_TOPIC)
     traffic.wait_subscribed([STEP_TOPIC, REPLAY_REQUEST_TOPIC])
     info = FROZEN_LAKE
     traffic.publish(ENV_INFO_TOPIC, encode_env_info(info))
     predict = {STEP_TOPIC: lambda msg: accept_steps(msg, info)[1],
-               REPLAY_REQUEST_TOPIC: lambda msg: decode_batch_request(msg, max_batch_size=MAX_BATCH_SIZE)}
-    if traffic.publishers[ENV_INFO_TOPIC].get_subscription_count():
-        predict[ENV_INFO_TOPIC] = decode_env_info
+               REPLAY_REQUEST_TOPIC: lambda msg: decode_batch_request(msg, max_batch_size=max_batch_size(info))}
+    replay.wait_for(r'storing transitions .* of .FrozenLake-v1', timeout=WAIT)  # steps count from env_info on
+    predict[ENV_INFO_TOPIC] = decode_env_info
     rng = np.random.default_rng(1)
     episode = 2000 + np.arange(info.num_envs)
     traffic.publish(STEP_TOPIC, step_message(info, episode, 0, rng.integers(0, 16, info.num_envs)))
@@ -307,9 +353,8 @@ def test_replay_buffer_takes_hostile_steps_and_requests_and_serves_only_clean_tr
         decode_replay_batch(answer, info)  # strict: no stored transition breaks the env's spaces
 
     burst()
-    check_stopped_cleanly(replay, traffic.expected, extra_kinds={'request over the rate',
-                                                                 'request of one client too many'},
-                          lenient_topics={ENV_INFO_TOPIC})
+    check_stopped_cleanly(replay, traffic.expected, extra_kinds=REPLAY_EXTRA_KINDS,
+                          )
 
 
 def decode_batch_request_of(msg: Float64MultiArray) -> int | None:
@@ -323,12 +368,13 @@ def test_recorder_records_every_hostile_message_and_closes_a_readable_bag(launch
     topics = {STEP_TOPIC: Float64MultiArray, ACTION_TOPIC: Float64MultiArray, ENV_INFO_TOPIC: String,
               GROUND_TRUTH_TOPIC: Float64MultiArray, REPLAY_REQUEST_TOPIC: Float64MultiArray,
               REPLAY_BATCH_TOPIC: Float64MultiArray}
-    traffic = Traffic(probe, topics)
+    traffic = Traffic(probe, topics, [recorder])
     traffic.wait_subscribed(topics)
     for topic in topics:
         recorder.wait_for(f'subscribed to {topic} ', timeout=WAIT)
     info = FROZEN_LAKE
     traffic.publish(ENV_INFO_TOPIC, encode_env_info(info))
+    predict = {STEP_TOPIC: lambda msg: accept_steps(msg, info)[1], ENV_INFO_TOPIC: decode_env_info}
     rng = np.random.default_rng(2)
     episode = 3000 + np.arange(info.num_envs)
     rounds = [0]
@@ -346,14 +392,14 @@ def test_recorder_records_every_hostile_message_and_closes_a_readable_bag(launch
     def burst(data):
         hostile = st.one_of(hostile_steps(info), hostile_actions(info), hostile_env_infos(info),
                             hostile_ground_truth(), hostile_requests(), poisoned_batches(info, 1, 1))
-        traffic.hostile(data.draw(st.lists(hostile, max_size=BURST)), {})
+        traffic.hostile(data.draw(st.lists(hostile, max_size=BURST)), predict)
         traffic.publish(STEP_TOPIC, step_message(info, episode, rounds[0], rng.integers(0, 16, info.num_envs)))
         rounds[0] += 1
         total = sum(traffic.sent.values())
         traffic.wait(lambda: recorded() >= total, f'{total} recorded messages')
 
     burst()
-    check_stopped_cleanly(recorder, Counter(), lenient_topics={STEP_TOPIC})
+    check_stopped_cleanly(recorder, traffic.expected, prefix='not counted for gaps: ')
     with Reader(bag) as reader:
         counts = Counter(message.topic for message in reader.messages())
     assert counts == traffic.sent
@@ -361,7 +407,7 @@ def test_recorder_records_every_hostile_message_and_closes_a_readable_bag(launch
 
 def test_spec_bridge_takes_hostile_robot_messages_and_actions(launch, probe):
     bridge = launch('spec_bridge', {'spec': str(SPEC)})
-    traffic = Traffic(probe, {ACTION_TOPIC: Float64MultiArray, '/odom': Odometry, '/goal': PointStamped})
+    traffic = Traffic(probe, {ACTION_TOPIC: Float64MultiArray, '/odom': Odometry, '/goal': PointStamped}, [bridge])
     steps, infos, commands = (traffic.listen(STEP_TOPIC), traffic.listen(ENV_INFO_TOPIC, String),
                               traffic.listen('/cmd_vel', Twist))
     bridge.wait_for('connected', timeout=WAIT)
@@ -384,6 +430,7 @@ def test_spec_bridge_takes_hostile_robot_messages_and_actions(launch, probe):
         traffic.wait(arrived, f'a step at distance {goal.point.x}')
 
     observe()
+    traffic.wait(lambda: infos, 'the env description of the bridge')
     info = decode_env_info(infos[-1])
     predict = {ACTION_TOPIC: lambda msg: accept_actions(msg, info)[1]}
 
@@ -445,7 +492,7 @@ def test_training_under_hostile_traffic_on_every_topic_still_reaches_95_percent(
     topics = {STEP_TOPIC: Float64MultiArray, ACTION_TOPIC: Float64MultiArray, ENV_INFO_TOPIC: String,
               GROUND_TRUTH_TOPIC: Float64MultiArray, REPLAY_REQUEST_TOPIC: Float64MultiArray,
               REPLAY_BATCH_TOPIC: Float64MultiArray}
-    traffic = Traffic(probe, topics)
+    traffic = Traffic(probe, topics, [env, replay, learner])
     steps, infos, requests = (traffic.listen(STEP_TOPIC), traffic.listen(ENV_INFO_TOPIC, String),
                               traffic.listen(REPLAY_REQUEST_TOPIC))
     learner.wait_for(r'episodes=\d+ steps=\d+', timeout=60)
@@ -454,7 +501,7 @@ def test_training_under_hostile_traffic_on_every_topic_still_reaches_95_percent(
     learner_checks = env_checks(info, far_ranges(info))
     predict = {
         **learner_checks, ACTION_TOPIC: lambda msg: accept_actions(msg, info)[1],
-        REPLAY_REQUEST_TOPIC: lambda msg: decode_batch_request(msg, max_batch_size=MAX_BATCH_SIZE),
+        REPLAY_REQUEST_TOPIC: lambda msg: decode_batch_request(msg, max_batch_size=max_batch_size(info)),
     }
 
     def real_steps() -> list:
@@ -467,11 +514,11 @@ def test_training_under_hostile_traffic_on_every_topic_still_reaches_95_percent(
     def burst(data):
         current = decode_step(real_steps()[-1], info)
         ids = np.column_stack([current.episode, current.step])
-        pending = [decode_batch_request(msg) for msg in requests[-2:] if len(msg.data) == 3]
+        pending = [decode_batch_request(msg) for msg in requests[-2:]]
         hostile = st.one_of(hostile_steps(info), hostile_actions(info, ids), hostile_env_infos(info),
-                            hostile_ground_truth(), hostile_requests(),
-                            *(poisoned_batches(info, request.client, request.request) for request in pending))
-        traffic.hostile(data.draw(st.lists(hostile, max_size=BURST)), predict)
+                            hostile_ground_truth(), hostile_requests(), poisoned_batches(info))
+        messages = data.draw(st.lists(hostile, max_size=BURST))
+        traffic.hostile([answer_pending(item, pending, number) for number, item in enumerate(messages)], predict)
         before = current.step.sum() + current.episode.sum()
         traffic.wait(lambda: any(decode_step(msg).step.sum() + decode_step(msg).episode.sum() != before
                                  for msg in real_steps()[-3:]), 'the env and the learner to take a step on')
@@ -479,15 +526,14 @@ def test_training_under_hostile_traffic_on_every_topic_still_reaches_95_percent(
 
     burst()
     learner.wait_for(r'training done after (\d+) steps', timeout=240)
-    replay_extra = {'request over the rate', 'request of one client too many'}
     check_stopped_cleanly(learner, Counter({key: count for key, count in traffic.expected.items()
                                             if key[0] in learner_checks}),
-                          lenient_topics={REPLAY_BATCH_TOPIC, ENV_INFO_TOPIC})
+                          lenient_topics={REPLAY_BATCH_TOPIC})
     check_stopped_cleanly(env, Counter({key: count for key, count in traffic.expected.items()
                                         if key[0] == ACTION_TOPIC}), extra_kinds={'stale', 'duplicate'})
     check_stopped_cleanly(replay, Counter({key: count for key, count in traffic.expected.items()
                                            if key[0] in (STEP_TOPIC, REPLAY_REQUEST_TOPIC)}),
-                          extra_kinds=replay_extra, lenient_topics={ENV_INFO_TOPIC, STEP_TOPIC})
+                          extra_kinds=REPLAY_EXTRA_KINDS, lenient_topics={STEP_TOPIC})
     arrays, _ = load_arrays(tmp_path / 'policy')
     learned, optimal = frozen_lake_values(arrays['q_values'])
     assert learned >= 0.95 * optimal, (learned, optimal)
