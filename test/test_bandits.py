@@ -199,3 +199,96 @@ def test_closed_loop_thompson_regret_grows_sublinearly_and_the_best_arm_dominate
     print(f'share of pulls on the best arm: min {share.min():.3f}, mean {share.mean():.3f}')
     assert metadata['posterior'] == 'beta'
     assert (share > 0.6).all(), share
+
+
+OFFSET = 2**40
+"""A second env node's first env index: far past anything that could be allocated by index."""
+
+
+def pulls(rounds: int, num_envs: int, num_arms: int, context_size: int, seed: int) -> list[tuple]:
+    """Per round: the envs that pull (a changing subset), their contexts, arms and rewards, in env order.
+
+    The first ``num_arms`` rounds give every env every arm, so no arm is left at a tie afterwards.
+    """
+    rng = np.random.default_rng(seed)
+    rounds_data = []
+    for number in range(rounds):
+        envs = np.arange(num_envs) if number >= 2 else np.flatnonzero(rng.random(num_envs) < 0.5)
+        arms = (number + envs) % num_arms if number < num_arms + 2 else rng.integers(num_arms, size=len(envs))
+        rounds_data.append((envs, rng.standard_normal((len(envs), context_size)), arms,
+                            rng.standard_normal(len(envs))))
+    return rounds_data
+
+
+def moves_of(envs, context, arms, reward, env_index) -> Transitions:
+    count = len(envs)
+    flags = np.zeros(count, dtype=bool)
+    return Transitions(context, arms[:, None].astype(np.float64), reward, context, flags, flags, env_index,
+                       np.zeros(count, dtype=np.int64))
+
+
+def feed(agent, rounds_data, offset: int, rng: np.random.Generator | None) -> None:
+    """Update ``agent`` round by round with env indices ``offset + env``, rows shuffled when ``rng`` is given."""
+    for envs, context, arms, reward in rounds_data:
+        order = rng.permutation(len(envs)) if rng is not None else np.arange(len(envs))
+        agent.update(moves_of(envs[order], context[order], arms[order], reward[order], offset + envs[order]))
+
+
+@pytest.mark.parametrize('algorithm', ['ucb1', 'epsilon_greedy', 'thompson', 'linucb'])
+def test_bandit_statistics_are_keyed_by_env_index_not_row_order(algorithm):
+    num_envs, num_arms, context_size = 6, 4, 3 if algorithm == 'linucb' else 1
+    info = EnvInfo('contextual_bandit', num_envs, context_size, num_actions=num_arms)
+    entry = ALGORITHMS[algorithm]
+    in_order, shuffled = (entry.build(info, entry.config()) for _ in range(2))
+    rounds_data = pulls(12, num_envs, num_arms, context_size, seed=3)
+    feed(in_order, rounds_data, 0, None)
+    feed(shuffled, rounds_data, OFFSET, np.random.default_rng(4))
+    # Ground truth, independent of the agents: pulls and reward sums of each (env, arm), by env.
+    counts, sums = np.zeros((num_envs, num_arms)), np.zeros((num_envs, num_arms))
+    for envs, _, arms, reward in rounds_data:
+        np.add.at(counts, (envs, arms), 1.0)
+        np.add.at(sums, (envs, arms), reward)
+    envs = np.arange(num_envs)
+    for agent, offset in ((in_order, 0), (shuffled, OFFSET)):
+        rows = agent.rows(offset + envs, num_envs)
+        np.testing.assert_array_equal(agent.counts[rows], counts)
+        assert len(agent.counts) == num_envs  # one row per env seen, whatever the index
+        if algorithm != 'linucb':
+            np.testing.assert_allclose(agent.sums[rows], sums, rtol=1e-12)
+    # No ties are left, so exploring or not, each env's arm depends on its own statistics only.
+    context = np.random.default_rng(5).standard_normal((num_envs, context_size))
+    order = np.random.default_rng(6).permutation(num_envs)
+    explore = algorithm in ('ucb1', 'linucb')
+    expected = in_order.act(context, explore=explore)
+    np.testing.assert_array_equal(shuffled.act(context[order], explore=explore, env_index=OFFSET + order),
+                                  expected[order])
+
+
+def test_linucb_keyed_by_env_index_matches_a_direct_ridge_solve_per_env():
+    agent = LinUcb(3, 4, LinUcbConfig(ridge=0.5))
+    rounds_data = pulls(10, 5, 3, 4, seed=7)
+    feed(agent, rounds_data, OFFSET, np.random.default_rng(8))
+    for env in range(5):
+        row = agent.rows(np.array([OFFSET + env]), 1)[0]
+        for arm in range(3):
+            x = np.vstack([agent.features(c[(e == env) & (a == arm)]) for e, c, a, _ in rounds_data])
+            r = np.concatenate([reward[(e == env) & (a == arm)] for e, _, a, reward in rounds_data])
+            np.testing.assert_allclose(agent.a_inverse[row, arm], np.linalg.inv(0.5 * np.eye(5) + x.T @ x),
+                                       atol=1e-10)
+            np.testing.assert_allclose(agent.b[row, arm], x.T @ r, atol=1e-12)
+
+
+def test_bandit_state_of_two_env_nodes_round_trips_in_any_arrival_order(tmp_path):
+    info = EnvInfo('bernoulli_bandit', 4, 1, num_actions=3)
+    entry = ALGORITHMS['ucb1']
+    agent = entry.build(info, entry.config())
+    second, first = OFFSET + np.arange(4), np.arange(4)
+    for envs in (second, first, second[::-1]):  # the second node is heard first
+        agent.update(moves_of(envs, np.zeros((4, 1)), envs % 3, np.ones(4), envs))
+    assert agent.slots.env_index.tolist() == second.tolist() + first.tolist()
+    save_arrays(tmp_path / 'ucb', agent.state(), agent.metadata())
+    other = entry.build(info, entry.config())
+    restore(other, tmp_path / 'ucb', 'ucb1')
+    everyone = np.concatenate([first, second])
+    np.testing.assert_array_equal(other.counts[other.rows(everyone, 8)], agent.counts[agent.rows(everyone, 8)])
+    assert other.counts[other.rows(second, 4)].sum() == 8 and other.counts[other.rows(first, 4)].sum() == 4

@@ -9,7 +9,7 @@ from msg_bridge.codec import EnvInfo
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms import algorithm_entry
-from rl_agent.algorithms.policy_search import Features, PolicySearch, PolicySearchConfig, build_policy_search
+from rl_agent.algorithms.policy_search import Features, PolicySearch, PolicySearchConfig, build_policy_search, softmax
 from rl_agent.evaluation import run_loop
 from rl_agent.policy_file import load_arrays
 from rl_env_sim.envs import make_env
@@ -118,3 +118,36 @@ def test_policy_search_reinforce_through_ros_goes_right(launch, tmp_path):
     learned = hallway_probabilities(agent)
     print(f'reinforce through ROS: P(right | 0) = {learned[0, RIGHT]:.3f}, start value {start_value(learned):.1f}')
     assert learned[0, RIGHT] > 0.95
+
+
+OFFSET = 2**40
+
+
+def test_finite_difference_pairs_follow_env_indices_in_act_and_update():
+    # Four envs on two env nodes; the second node (first env index 2**40) is heard first, its rows reversed.
+    config = PolicySearchConfig(estimator='finite_difference', perturbation=0.5, learning_rate=0.1,
+                                episodes_per_update=1)
+    agent = PolicySearch(Features(11, 1), 2, 4, config)
+    arrival = [np.array([OFFSET + 1, OFFSET]), np.array([3, 2])]
+    slots = {OFFSET: 0, OFFSET + 1: 1, 2: 2, 3: 3}  # slot by first appearance; pair k is slots 2k, 2k + 1
+    start = np.zeros((2, 1))
+    for envs in arrival:
+        probabilities = agent.behaviour(start, env_index=envs)
+        for row, env in enumerate(envs):
+            slot = slots[int(env)]
+            sign = 1.0 if slot % 2 == 0 else -1.0
+            theta = np.zeros((11, 2))
+            theta.flat[slot // 2] = sign * config.perturbation  # coordinate d_k of pair k, at the first update
+            np.testing.assert_allclose(probabilities[row], softmax(theta[0]))
+    returns = {OFFSET: 3.0, OFFSET + 1: 1.0, 2: -2.0, 3: 6.0}
+    for envs in arrival:
+        reward = np.array([returns[int(env)] for env in envs])
+        done = np.ones(2, dtype=bool)
+        agent.update(Transitions(start, np.zeros((2, 1)), reward, start, done, ~done, envs, np.zeros(2)))
+    assert agent.updates == 1
+    # (J+ - J-) / (2 epsilon) along each pair's coordinate: pair 0 is the second node's, pair 1 the first's.
+    expected = np.zeros((11, 2))
+    expected.flat[0] = config.learning_rate * (returns[OFFSET] - returns[OFFSET + 1]) / (2 * config.perturbation)
+    expected.flat[1] = config.learning_rate * (returns[2] - returns[3]) / (2 * config.perturbation)
+    np.testing.assert_allclose(agent.theta, expected)
+    assert len(agent.fresh_from) == 4  # per env seen, not per env index
