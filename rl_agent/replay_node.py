@@ -83,8 +83,6 @@ MAX_BATCH_BYTES = 4 << 20
 keeps up to ``qos_depth`` replies for a slow subscriber, so this bounds that history too (400 MB at 100)."""
 MAX_STORE_BYTES = 8 << 30
 """Largest store: an env whose widths would make ``capacity`` slots larger is not stored from (one warning)."""
-MAX_ENV_NODES = 256
-"""Env nodes (index ranges) of one problem stored from; an env_info beyond them is dropped."""
 
 
 def max_batch_size(info: EnvInfo) -> int:
@@ -165,10 +163,17 @@ class ReplayNode(Node):
         elif not info.same_problem(self.info):
             self.drops.drop(ENV_INFO_TOPIC, 'another problem', f'ignored an env node serving another problem: '
                             f'{info.env!r} obs[{info.observation_size}], storing {self.info.env!r}')
-        elif len(self.envs.ranges) >= MAX_ENV_NODES:
-            self.drops.drop(ENV_INFO_TOPIC, 'too many env nodes', f'ignored env node {info.first_env_index}: '
-                            f'already storing from {MAX_ENV_NODES}')
-        elif self.envs.add(info):
+        else:
+            self.add_envs(info)
+
+    def add_envs(self, info: EnvInfo) -> None:
+        """Store from one more env node of the same problem, within the contract's cap on env nodes."""
+        try:
+            added = self.envs.add(info)
+        except InvalidMessage as error:
+            self.drops.drop(ENV_INFO_TOPIC, error.kind, f'ignored an env node: {error}')
+            return
+        if added:
             self.get_logger().info(f'storing envs {self.envs} of {info.env!r}')
 
     def start(self, info: EnvInfo) -> None:

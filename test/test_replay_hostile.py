@@ -201,6 +201,11 @@ def test_replay_env_indices_near_2_52_cost_nothing_and_outside_ones_are_dropped(
     probe.spin_until(lambda: stats(probe).get('size') == 2, 10, 'the two transitions of envs 2**52 and 2**52 + 1')
     probe.spin_until(lambda: stats(probe)['dropped'].get('env_index out of range on /rl/step') == 2, 10,
                      'the two steps outside the range')
+    topics['info'].publish(encode_env_info(EnvInfo(**{**info.__dict__, 'first_env_index': 0})))  # a second node
+    replay.wait_for(rf'storing envs \[{first}, {first + 2}\), \[0, 2\) of', timeout=10)
+    for index in (0, 1):
+        topics['step'].publish(step(0, 5, index, np.nan if index == 0 else 1.0, [[float(index)]]))
+    probe.spin_until(lambda: stats(probe).get('size') == 3, 10, 'a transition of env 0 of the second node')
     peak = vm_peak_mb(replay.process.pid)
     print(f'replay_buffer with env indices 2**52 and 2**52 + 1: peak {peak:.0f} MB')
     assert replay.process.poll() is None and peak < 400
