@@ -94,6 +94,8 @@ class Reader:
         if meta.compression_mode.lower() == 'file':
             raise BagError(f'{metadata_path}: file compression ({meta.compression_format}) is not supported; '
                            'decompress the files or record with chunk compression')
+        for outside in (name for name in meta.relative_file_paths if Path(name).name != name or name in ('.', '..')):
+            raise BagError(f'{metadata_path}: lists {outside[:200]!r}, not a file name in the bag directory')
         listed = [self.path / name for name in meta.relative_file_paths]
         for missing in (p for p in listed if not p.is_file()):
             raise BagError(f'{metadata_path}: lists {missing.name}, which is not in {self.path}')

@@ -230,6 +230,14 @@ def yaml_huge(good: Path, target: Path) -> Path:
     return target
 
 
+def path_outside(good: Path, target: Path) -> Path:
+    """metadata.yaml that lists a file outside the bag directory."""
+    _copy(good, target)
+    path = target / 'metadata.yaml'
+    path.write_text(path.read_text().replace('good_0.mcap', '../good/good_0.mcap'))
+    return target
+
+
 def type_name_bag(target: Path, rows: np.ndarray, info: EnvInfo, type_name: str) -> Path:
     """A good bag whose step topic names ``type_name`` (metadata and schema), beside the marker package."""
     write_bag(target, rows, info, step_type=type_name)
@@ -288,6 +296,7 @@ def build(directory: Path) -> dict[str, Path]:
     cases['yaml_bomb'] = yaml_bomb(good, directory / 'yaml_bomb')
     cases['yaml_qos_bomb'] = qos_bomb(good, directory / 'yaml_qos_bomb')
     cases['yaml_huge'] = yaml_huge(good, directory / 'yaml_huge')
+    cases['path_outside'] = path_outside(good, directory / 'path_outside')
     types = directory / 'types'
     types.mkdir()
     for name, type_name in BAD_TYPES.items():

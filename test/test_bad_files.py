@@ -46,6 +46,7 @@ EXPECTED = {
     'yaml_bomb': (REFUSED, REFUSED, r'metadata\.yaml: line 1: YAML anchors and aliases are refused', None),
     'yaml_qos_bomb': (REFUSED, REFUSED, r'metadata\.yaml: topic /rl/env_info: line 1: YAML anchors', None),
     'yaml_huge': (REFUSED, REFUSED, r'metadata\.yaml: \d+ bytes, more than the 8388608', None),
+    'path_outside': (REFUSED, REFUSED, r"metadata\.yaml: lists '\.\./good/good_0\.mcap', not a file name", None),
     'junk_rows': (READ, READ, r'skipped 1 row \(reward not finite\)', 'all'),
     'env_info_not_json': (READ, READ, r'skipped 1 message \(env_info invalid\).*not JSON', 'all'),
     'not_mcap': (REFUSED, REFUSED, r'broken_0\.mcap: not an MCAP file \(bad magic\)', None),
@@ -162,9 +163,9 @@ def _fitted_q(corpus: dict[str, Path], case: str, out: Path, *options: str) -> l
 
 
 @pytest.mark.slow
-def test_bad_files_fitted_q_train_skips_junk_rows_and_refuses_bombs(corpus, truth, tmp_path):
-    commands = {case: _fitted_q(corpus, case, tmp_path) for case in ('good', 'junk_rows', 'yaml_bomb', 'zstd_bomb',
-                                                                      'index_corrupt', 'bitflip_0')}
+def test_bad_files_fitted_q_train_skips_junk_rows_and_refuses_a_yaml_bomb(corpus, truth, tmp_path):
+    # the reader is bag to-npz's: the other cases are read there; these show the trainer's side
+    commands = {case: _fitted_q(corpus, case, tmp_path) for case in ('good', 'junk_rows', 'yaml_bomb')}
     commands['strict'] = _fitted_q(corpus, 'junk_rows', tmp_path / 'strict', '--strict')
     runs = _runs(corpus, commands)
     prefix = 'fitted_q: '
@@ -173,19 +174,17 @@ def test_bad_files_fitted_q_train_skips_junk_rows_and_refuses_bombs(corpus, trut
     assert len(runs['junk_rows'].stderr.splitlines()) == len(JUNK_KINDS)
     check_bounded(runs['strict'], REFUSED, r'junk_rows', prefix)
     check_bounded(runs['yaml_bomb'], REFUSED, r'YAML anchors and aliases are refused', prefix)
-    check_bounded(runs['zstd_bomb'], READ, r'claims 1073741824 bytes', prefix)
-    check_bounded(runs['index_corrupt'], READ, r'message index of the chunk', prefix)
-    check_bounded(runs['bitflip_0'], None, None, prefix)
     expected = len(ground_truth(truth))
-    for case in ('good', 'junk_rows', 'index_corrupt'):
+    for case in ('good', 'junk_rows'):
         assert f'transitions                 {expected} (' in runs[case].stdout, runs[case].stdout
 
 
 @pytest.mark.slow
 def test_bad_files_bag_play_imports_no_module_a_type_names(corpus):
-    commands = {name: [executable('bag'), 'play', str(corpus[name]), '--rate', '100'] for name in BAD_TYPES}
+    played = {name: BAD_TYPES[name] for name in ('type_os', 'type_marker')}  # the others: test_bag, in-process
+    commands = {name: [executable('bag'), 'play', str(corpus[name]), '--rate', '100'] for name in played}
     runs = _runs(corpus, commands, ros=True)
-    for name, type_name in BAD_TYPES.items():
+    for name, type_name in played.items():
         result = runs[name]
         assert result.returncode == 0 and result.seconds < MAX_SECONDS and result.peak_mb < MAX_MB, result.stderr
         assert 'Traceback' not in result.stderr

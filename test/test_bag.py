@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import sys
 from pathlib import Path
@@ -24,7 +25,8 @@ from msg_bridge.bag_mcap import McapFile
 from msg_bridge.bag_metadata import qos_profile
 from msg_bridge.bag_schema import DELIMITER, encode_float64_multiarray, encode_string, message_definition
 from msg_bridge.codec import EnvInfo, StepBatch, encode_env_info, encode_step, step_array, step_columns_label
-from msg_bridge.errors import BagError
+from msg_bridge.errors import BagError, InvalidMessage
+from msg_bridge.message_types import message_class
 from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
 from msg_bridge.transitions import pair_rows
 
@@ -301,3 +303,15 @@ def test_bag_writer_and_reader_refuse_the_wrong_state(tmp_path):
     reader = Reader(path)
     with pytest.raises(BagError, match='reader is new'):
         next(reader.messages())
+
+
+@pytest.mark.parametrize('type_name, kind', [
+    ('os/msg/Path', 'type not installed'), ('antigravity/msg/X', 'type not installed'), ('../x', 'type name'),
+    ('std_msgs/msg/Nothing', 'type not installed'), ('std_srvs/msg/Trigger', 'type not installed'),
+    ('std_msgs/String', 'type name'), ('std_msgs/msg/String/../x', 'type name'), ('Std/msg/X', 'type name'),
+])
+def test_bag_message_types_imports_only_installed_interface_packages(type_name, kind):
+    with pytest.raises(InvalidMessage, match=re.escape(type_name)) as caught:
+        message_class(type_name)
+    assert caught.value.kind == kind
+    assert 'antigravity' not in sys.modules and message_class('std_msgs/msg/String') is String
