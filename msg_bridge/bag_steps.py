@@ -278,15 +278,15 @@ def recorded_envs(bag: Reader, topic: str, skipped: Skipped) -> tuple[EnvInfo | 
         what = f'{bag.path}: {topic} at {message.log_time}'
         try:
             found = EnvInfo.from_json(decode_string(message.data, what), what)
+            if info is not None and not info.same_problem(found):
+                skipped.add('env_info of another env', 1, 'message', f'{what}: describes {found.env!r} '
+                                                                       f'{found.options}, the first {info.env!r}')
+                continue
+            ranges.add(found)  # refuses more env nodes than the contract accepts
         except (BagError, InvalidMessage) as error:
             skipped.add('env_info invalid', 1, 'message', str(error))
             continue
-        if info is not None and not info.same_problem(found):
-            skipped.add('env_info of another env', 1, 'message',
-                        f'{what}: describes {found.env!r} {found.options}, the first one {info.env!r} {info.options}')
-            continue
         info = info or found
-        ranges.add(found)
     return info, ranges if info is not None else None
 
 

@@ -315,3 +315,25 @@ def test_bag_message_types_imports_only_installed_interface_packages(type_name, 
         message_class(type_name)
     assert caught.value.kind == kind
     assert 'antigravity' not in sys.modules and message_class('std_msgs/msg/String') is String
+
+
+def test_bag_read_steps_checks_rows_against_every_recorded_env_node(tmp_path):
+    """Two env nodes of one problem (env indices [0, 3) and [3, 6)): both kept; a third problem's info is not."""
+    second = EnvInfo(env='hallway', num_envs=3, observation_size=1, num_actions=2, first_env_index=3)
+    other = EnvInfo(env='gridworld', num_envs=3, observation_size=1, num_actions=4, first_env_index=6)
+    batches = step_rows(12)
+    shifted = [rows.copy() for rows in batches]
+    for rows in shifted:
+        rows[:, 0] += 3
+    with Writer(tmp_path / 'more') as writer:
+        writer.add_topic(ENV_INFO_TOPIC, STRING)
+        writer.add_topic(STEP_TOPIC, FLOAT_ARRAY)
+        for number, info in enumerate((INFO, second, other)):
+            writer.write(ENV_INFO_TOPIC, serialize_message(encode_env_info(info)), 1_000 + number)
+        for number, rows in enumerate(part for pair in zip(batches, shifted) for part in pair):
+            writer.write(STEP_TOPIC, encode_float64_multiarray(rows, step_columns_label(1, 1)), 10_000 + number)
+    with pytest.warns(BagWarning, match=r"skipped 1 message \(env_info of another env\).*'gridworld'"):
+        steps = read_steps(tmp_path / 'more')
+    np.testing.assert_array_equal(steps.rows, np.vstack([part for pair in zip(batches, shifted) for part in pair]))
+    with pytest.raises(BagError, match='gridworld'):
+        read_steps(tmp_path / 'more', strict=True)
