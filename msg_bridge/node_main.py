@@ -10,7 +10,11 @@ A signal only sets a flag, read between callbacks, so no callback is cut in half
 The loop calls ``spin_once`` with a short timeout rather than ``spin()``: in
 the Jazzy wheels the EventsExecutor's ``spin()`` busy-waits at 100% CPU and
 never returns on SIGINT, while ``spin_once`` sleeps and lets shutdown through.
-A node ends its own run by setting ``node.finished``.
+A node ends its own run by setting ``node.finished`` (and may set
+``node.exit_status`` for the process, as the recorder does when a disk fails); a callback that meets an
+error the user must fix (a policy file that does not fit the env) stores it in
+``node.failure`` rather than raising through the executor, which would log a
+stack trace: the loop then ends with the same one line and exit status 2.
 """
 
 from __future__ import annotations
@@ -61,6 +65,8 @@ def run_node(build: Callable[[], Node], args: list[str] | None = None) -> int:
         executor.add_node(node)
         while rclpy.ok() and not getattr(node, 'finished', False) and not _StopRequest.requested:
             executor.spin_once(timeout_sec=SPIN_TIMEOUT)
+            if getattr(node, 'failure', None) is not None:
+                raise node.failure
     except (ConfigError, PolicyFileError) as error:
         print(f'error: {error}', file=sys.stderr)
         return 2
@@ -73,4 +79,4 @@ def run_node(build: Callable[[], Node], args: list[str] | None = None) -> int:
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return getattr(node, 'exit_status', 0)

@@ -236,14 +236,7 @@ class RecorderNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the recorder; 2 for a bad parameter or output, 1 when the disk stopped the recording."""
-    nodes: list[RecorderNode] = []
-
-    def build() -> RecorderNode:
-        nodes.append(RecorderNode())
-        return nodes[-1]
-
-    status = run_node(build, args)
-    return status or (nodes[0].exit_status if nodes else 0)
+    return run_node(RecorderNode, args)
 
 
 if __name__ == '__main__':

@@ -25,14 +25,15 @@ from std_msgs.msg import Float64MultiArray, String
 from msg_bridge.codec import accept_steps, decode_env_info, decode_ground_truth, encode_action
 from msg_bridge.config import option, validate
 from msg_bridge.drops import DropCounter
-from msg_bridge.errors import ConfigError, InvalidMessage
+from msg_bridge.errors import ConfigError, InvalidMessage, PolicyFileError
 from msg_bridge.node_main import run_node
 from msg_bridge.outputs import check_writable
 from msg_bridge.params import declare_config
 from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, GROUND_TRUTH_TOPIC, STEP_TOPIC, latched_qos, stream_qos
 from rl_agent.algorithms import ALGORITHMS, algorithm_entry
 from rl_agent.learner_session import LearnerSession, SessionPlan
-from rl_agent.replay_node import ReplayClient
+from rl_agent.policy_file import load_arrays
+from rl_agent.replay_node import ReplayClient, max_batch_size
 
 __all__ = ['LearnerConfig', 'LearnerNode', 'main']
 
@@ -68,6 +69,8 @@ class LearnerNode(Node):
         config = self.config
         if config.mode == 'train' and config.policy_path:
             check_writable(config.policy_path, 'parameter policy_path')
+        if config.mode == 'eval':
+            load_arrays(config.policy_path)  # a missing or broken file is one line now, not after env_info
         entry = algorithm_entry(config.algorithm)
         algorithm_config = declare_config(self, entry.config)
         logger = self.get_logger()
@@ -76,6 +79,7 @@ class LearnerNode(Node):
         self.session = LearnerSession(plan, lambda info: entry.build(info, algorithm_config),
                                       logger.info, logger.error)
         self.early_step: Float64MultiArray | None = None
+        self.failure: Exception | None = None
         self.drops = DropCounter(logger.warning)
         depth = config.qos_depth
         self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
@@ -86,7 +90,8 @@ class LearnerNode(Node):
         self.replay = None
         if config.replay and config.mode == 'train':
             self.replay = ReplayClient(self, self.session.learn_replayed, batch_size=config.replay_batch_size,
-                                       max_pending=max(1, 4 * config.replay_updates), qos_depth=depth)
+                                       max_pending=max(1, 4 * config.replay_updates), qos_depth=depth,
+                                       drops=self.drops)
         logger.info(f'{config.mode}: {config.algorithm}, waiting for {ENV_INFO_TOPIC}')
 
     @property
@@ -101,13 +106,23 @@ class LearnerNode(Node):
             self.drops.drop(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
             return
         first = self.session.info is None
-        line = self.session.add_env(info)
+        try:
+            line = self.session.add_env(info)
+        except (ConfigError, PolicyFileError) as error:
+            self.failure = error  # run_node ends the run with this one line, exit status 2
+            return
         if line:
             (self.get_logger().info if first or 'now' in line else self.get_logger().warning)(line)
         if first and self.replay is not None:
             if not hasattr(self.session.agent, 'gradient_step'):
-                raise ConfigError(f'parameter replay = true: algorithm {self.config.algorithm!r} does not learn '
-                                  'from replayed mini-batches (q_learning and q_approx do)')
+                self.failure = ConfigError(f'parameter replay = true: algorithm {self.config.algorithm!r} does not '
+                                           'learn from replayed mini-batches (q_learning and q_approx do)')
+                return
+            if self.config.replay_batch_size > max_batch_size(info):
+                self.failure = ConfigError(f'parameter replay_batch_size = {self.config.replay_batch_size}: '
+                                           f'the replay node answers at most {max_batch_size(info)} rows of '
+                                           f'{info.env!r}')
+                return
             self.replay.info = info
         if first and self.early_step is not None:
             self.on_step(self.early_step)

@@ -170,8 +170,8 @@ class LearnerSession:
             self.save()
         if self.plan.max_steps and steps >= self.plan.max_steps and not self.done:
             self.done = True
+            self.save()  # before the line below: a watcher may read the policy as soon as it sees it
             self.log(f'training done after {steps} steps')
-            self.save()
 
     @property
     def finished(self) -> bool:

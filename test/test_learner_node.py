@@ -1,4 +1,4 @@
-"""The learner node on its own, fed by a probe node: one answer per step, the same answer to a repeat."""
+"""The learner node fed by a probe node: one answer per step, the same answer to a repeat, bad input refused."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from std_msgs.msg import Float64MultiArray, String
 
 from msg_bridge.codec import EnvInfo, StepBatch, decode_action, encode_env_info, encode_step
 from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
+from rl_agent.policy_file import save_arrays
 
 
 def first_steps(count: int, episode: int) -> Float64MultiArray:
@@ -34,3 +35,46 @@ def test_learner_answers_a_repeated_step_with_the_answer_it_already_gave(launch,
     np.testing.assert_array_equal(repeat, first)  # no new random draw for a repeat
     assert not np.array_equal(fresh, first)  # 64 fair coin flips: equal by chance with p = 2**-64
     assert answers[2].episode.tolist() == [8] * 64
+
+
+def publish_hallway(probe, num_envs: int = 1):
+    info = probe.node.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
+    info.publish(encode_env_info(EnvInfo(env='hallway', num_envs=num_envs, observation_size=1, num_actions=2,
+                                         num_states=11)))
+    return info
+
+
+def test_learner_eval_with_a_non_finite_policy_exits_2_in_one_line(launch, probe, tmp_path):
+    agent_state = {'q_values': np.full((11, 2), np.nan)}
+    save_arrays(tmp_path / 'nan', agent_state, {'algorithm': 'q_learning', 'config': {}})
+    learner = launch('learner', {'mode': 'eval', 'policy_path': str(tmp_path / 'nan')})
+    publish_hallway(probe)
+    probe.spin_until(lambda: learner.process.poll() is not None, 20, 'the learner to exit')
+    output = learner.output()
+    assert learner.process.returncode == 2
+    assert 'non-finite' in output and 'q_values' in output
+    assert 'Traceback' not in output and 'Error occurred' not in output and 'FATAL' not in output
+
+
+def test_learner_drops_steps_of_another_env_and_answers_its_own(launch, probe):
+    """Rows wider than env_info, env indices outside it and states past num_states are refused, by kind."""
+    learner = launch('learner')
+    publish_hallway(probe, num_envs=2)
+    steps = probe.node.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos())
+    answers = []
+    probe.node.create_subscription(Float64MultiArray, ACTION_TOPIC, lambda m: answers.append(decode_action(m)),
+                                   stream_qos())
+    probe.spin_until(lambda: steps.get_subscription_count() > 0, 20, 'the learner to subscribe')
+    wide = StepBatch(np.arange(2), np.zeros(2, np.int64), np.zeros(2, np.int64), np.zeros(2), np.zeros(2, bool),
+                     np.zeros(2, bool), np.full((2, 1), np.nan), np.zeros((2, 4)))
+    steps.publish(encode_step(wide))  # obs[4] against obs[1]
+    mixed = StepBatch(np.array([0, 1, 5]), np.zeros(3, np.int64), np.zeros(3, np.int64), np.zeros(3),
+                      np.zeros(3, bool), np.zeros(3, bool), np.full((3, 1), np.nan), np.array([[3.0], [11.0], [0.0]]))
+    steps.publish(encode_step(mixed))  # env 1 is past num_states, env 5 is not announced
+    probe.spin_until(lambda: len(answers) >= 1, 10, 'the answer to the one good row')
+    assert answers[0].env_index.tolist() == [0] and len(answers) == 1
+    learner.interrupt(timeout=5)
+    summary = learner.output()
+    assert '1 layout differs from env_info on /rl/step' in summary
+    assert '1 obs outside the space on /rl/step' in summary and '1 env_index out of range on /rl/step' in summary
+    assert 'Traceback' not in summary
