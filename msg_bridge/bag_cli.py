@@ -25,6 +25,7 @@ import numpy as np
 
 from msg_bridge.bag import STEP_TOPIC, Reader, read_steps
 from msg_bridge.errors import BagError, RlError
+from msg_bridge.outputs import check_writable
 
 __all__ = ['main', 'format_info', 'warnings_as_lines']
 
@@ -121,6 +122,7 @@ def _play(options: argparse.Namespace, extra: list[str]) -> int:
 
 
 def _to_npz(options: argparse.Namespace) -> int:
+    check_writable(options.output, 'output')
     steps = read_steps(options.bag, topic=options.topic, strict=options.strict)
     try:
         np.savez_compressed(

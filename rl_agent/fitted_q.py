@@ -31,6 +31,7 @@ from msg_bridge.bag_cli import warnings_as_lines
 from msg_bridge.config import describe
 from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import BagError, ConfigError, PolicyFileError, RlError
+from msg_bridge.outputs import check_writable
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.fitted_q import (
     FitResult,
@@ -329,6 +330,8 @@ def _config(options: argparse.Namespace) -> FittedQConfig:
 
 
 def _run(options: argparse.Namespace) -> None:
+    if options.command in ('train', 'online'):
+        check_writable(options.out, '--out', directory=True)  # before any work: a run must not end unsaved
     if options.command == 'train':
         config = _config(options)
         if options.spec:
