@@ -1,0 +1,99 @@
+"""One learner, two env nodes (first env indices 0 and 1000): per-env statistics follow the env index.
+
+The bandits keep statistics per env and policy search runs perturbation
+pairs per env, so an agent that keyed them by row order would crash (IndexError) on the second node's indices or
+learn one node's envs into the other's rows. Each test runs real env_sim
+nodes and a learner over DDS, then judges the saved policy against ground
+truth the test rebuilds itself: the arm means it gave the env nodes, or each
+contextual env's weights redrawn from the node's seed. The bounds hold with a
+margin over 30 seeds in-process (worst regret per pull 0.15 for UCB1 and
+epsilon-greedy, 0.05 for Thompson, against 0.4 for a uniform arm; LinUCB's
+greedy regret at most 0.06 of a uniform arm's).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from msg_bridge.contract import EnvInfo
+from rl_agent.algorithms import ALGORITHMS
+from rl_agent.policy_file import load_arrays, restore
+from rl_env_sim.envs import make_env
+from rl_env_sim.envs.hallway import RIGHT
+
+ENVS_PER_NODE = 8
+NODES = ({'first_env_index': 0, 'seed': 11}, {'first_env_index': 1000, 'seed': 12})
+MEANS = np.array([0.1, 0.3, 0.5, 0.7, 0.9])
+PULLS = 300
+"""Fewest pulls each env of each node must have made; the run lasts long enough for a node heard late."""
+TRAINED = r'training done after \d+ steps'
+
+
+def env_indices(node: dict) -> np.ndarray:
+    return node['first_env_index'] + np.arange(ENVS_PER_NODE)
+
+
+def train(launch, tmp_path, env: dict, learner: dict, max_steps: int) -> None:
+    """Two env nodes and a learner until it has saved its policy after ``max_steps`` steps (over both nodes)."""
+    for node in NODES:
+        launch('env_sim', {**env, **node, 'num_envs': ENVS_PER_NODE}).wait_for('serving', timeout=30)
+    process = launch('learner', {**learner, 'policy_path': str(tmp_path / 'policy'), 'max_steps': max_steps,
+                                 'exit_when_done': True})
+    process.wait_for(TRAINED, timeout=120)
+    process.process.wait(timeout=20)
+    print(process.output()[-2000:])
+    assert process.process.returncode == 0 and 'Traceback' not in process.output(), process.output()
+
+
+@pytest.mark.parametrize('algorithm', ['ucb1', 'thompson', 'epsilon_greedy'])
+def test_bandits_learn_every_env_of_both_nodes_in_its_own_row(launch, tmp_path, algorithm):
+    env = {'env': 'bernoulli_bandit', 'max_episode_steps': 100_000,
+           'env_options': f"'{{means: {MEANS.tolist()}}}'"}
+    train(launch, tmp_path, env, {'algorithm': algorithm, 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS)
+    arrays, _ = load_arrays(tmp_path / 'policy')
+    order = np.argsort(arrays['env_index'])
+    assert arrays['env_index'][order].tolist() == [*env_indices(NODES[0]), *env_indices(NODES[1])]
+    counts = arrays['counts'][order].reshape(2, ENVS_PER_NODE, len(MEANS))
+    for node, node_counts in zip(NODES, counts):
+        pulls = node_counts.sum(axis=1)
+        regret_per_pull = (node_counts * (MEANS.max() - MEANS)).sum() / pulls.sum()
+        print(f'{algorithm}, envs from {node["first_env_index"]}: pulls per env {pulls.tolist()}, '
+              f'regret per pull {regret_per_pull:.3f} (uniform 0.4)')
+        assert (pulls == pulls[0]).all() and pulls[0] >= PULLS  # a node's envs pull together
+        assert regret_per_pull < 0.2
+
+
+def test_linucb_learns_each_contextual_env_of_both_nodes(launch, tmp_path):
+    train(launch, tmp_path, {'env': 'contextual_bandit', 'max_episode_steps': 100_000},
+          {'algorithm': 'linucb', 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS)
+    info = EnvInfo('contextual_bandit', ENVS_PER_NODE, 5, num_actions=10)
+    entry = ALGORITHMS['linucb']
+    agent = entry.build(info, entry.config())
+    restore(agent, tmp_path / 'policy', 'linucb')
+    rng = np.random.default_rng(0)
+    for node in NODES:
+        truth = make_env('contextual_bandit', ENVS_PER_NODE)
+        truth.reset(seed=node['seed'])  # the problems env_sim drew from its seed
+        context = rng.standard_normal((ENVS_PER_NODE * 200, 5))
+        row = np.repeat(np.arange(ENVS_PER_NODE), 200)
+        values = np.einsum('nkd,nd->nk', truth.weights[row], context) + truth.bias[row]
+        greedy = agent.act(context, explore=False, env_index=node['first_env_index'] + row)
+        regret = (values.max(axis=1) - values[np.arange(len(row)), greedy]).mean()
+        uniform = (values.max(axis=1) - values.mean(axis=1)).mean()
+        print(f'linucb, envs from {node["first_env_index"]}: greedy regret {regret:.3f}, uniform {uniform:.3f}')
+        assert regret < 0.3 * uniform
+
+
+def test_policy_search_finite_differences_learn_from_both_nodes(launch, tmp_path):
+    learner = {'algorithm': 'policy_search', 'estimator': 'finite_difference', 'learning_rate': 0.01,
+               'episodes_per_update': 2, 'perturbation': 1.0, 'gamma': 0.99, 'seed': 0}
+    train(launch, tmp_path, {'env': 'hallway'}, learner, 20_000)
+    arrays, metadata = load_arrays(tmp_path / 'policy')
+    entry = ALGORITHMS['policy_search']
+    agent = entry.build(EnvInfo('hallway', 2 * ENVS_PER_NODE, 1, num_actions=2, num_states=11), entry.config())
+    agent.load_state(arrays)
+    right = agent.probabilities(np.arange(11, dtype=np.float64)[:, None])[:, RIGHT]
+    print(f'policy_search from two nodes: {metadata["updates"]} updates, P(right | s) = {right.round(3).tolist()}')
+    assert metadata['updates'] > 10
+    assert right[0] > 0.95
