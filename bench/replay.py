@@ -119,24 +119,31 @@ def over_ros(stored: int, seconds: float, logs: Path) -> dict:
     os.environ.update(local_ros_environment(fresh_domain=True))
     import rclpy
     from rclpy.experimental import EventsExecutor
+    from std_msgs.msg import String
 
+    from msg_bridge.codec import EnvInfo, encode_env_info
+    from msg_bridge.topics import ENV_INFO_TOPIC, latched_qos
     from rl_agent.replay_node import ReplayClient
 
     path = logs / 'bench_replay.npz'
     store = ReplayStore(stored, OBSERVATION_SIZE, ACTION_SIZE)
     store.add(random_transitions(stored, np.random.default_rng(1)))
     store.save(path)
-    server = NodeProcess.node('replay_buffer', {'capacity': stored, 'persist_path': str(path)}, dict(os.environ),
-                              logs)
+    unlimited = {'request_rate': 1e6, 'request_burst': 1_000_000}  # the bench measures the node, not its cap
+    server = NodeProcess.node('replay_buffer', {'capacity': stored, 'persist_path': str(path), **unlimited},
+                              dict(os.environ), logs)
     rclpy.init()
     node = rclpy.create_node('replay_bench_client')
+    info = EnvInfo(env='bench', num_envs=64, observation_size=OBSERVATION_SIZE, action_size=ACTION_SIZE,
+                   num_actions=2)
+    node.create_publisher(String, ENV_INFO_TOPIC, latched_qos()).publish(encode_env_info(info))
     results = {}
     try:
-        server.wait_for(r'ready: .*size=', timeout=60)
+        server.wait_for(r'loaded \d+ transitions', timeout=60)  # the store is loaded once the env is announced
         executor = EventsExecutor()
         executor.add_node(node)
         client = ReplayClient(node, lambda transitions: None, batch_size=SAMPLE_BATCH, max_pending=64,
-                              timeout=5.0)
+                              timeout=5.0, info=info)
         while not client.connected:
             executor.spin_once(timeout_sec=0.05)
         batches_per_second(client, executor, 1, 1.0)  # warm-up

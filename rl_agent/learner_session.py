@@ -110,6 +110,7 @@ class LearnerSession:
         self.agent = self.build_agent(info)
         if not self.plan.train:
             restore(self.agent, self.plan.policy_path, self.plan.algorithm)
+            self.log(f'loaded {self.plan.policy_path}')
         elif self.plan.resume and self.plan.policy_path and policy_exists(self.plan.policy_path):
             self._resume()
         self.info = info

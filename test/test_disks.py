@@ -327,8 +327,6 @@ def test_disks_replay_unwritable_persist_path_exits_2_at_start_up(launch, read_o
     assert str(read_only / 'replay.npz') in line and 'Read-only file system (EROFS)' in line
 
 
-@pytest.mark.xfail(strict=True, reason='fitted_q train does not check --out at start-up yet: it loads the bags, '
-                   'then out.mkdir raises OSError, a traceback and exit 1 (rl_agent/fitted_q.py, the lead\'s side)')
 def test_disks_fitted_q_train_unwritable_out_exits_2_before_fitting(read_only):
     out = read_only / 'fit'
     done = subprocess.run([executable('fitted_q'), 'train', str(SHIPPED / 'frozenlake_random'), '--out', str(out),
