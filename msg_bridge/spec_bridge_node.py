@@ -181,6 +181,10 @@ class SpecBridgeNode(Node):
             return
         self.drops.faults(ACTION_TOPIC, faults, 'dropped action rows')
         actions = actions.select(actions.env_index == 0)
+        offered = (actions.episode == 0) & (actions.step < self.step)
+        self.drops.drop(ACTION_TOPIC, 'not offered', 'ignored an answer to a step not offered yet',
+                        int(np.count_nonzero(~offered)))
+        actions = actions.select(offered)
         if not len(actions):
             return
         newest = int(np.argmax(actions.step))

@@ -107,12 +107,13 @@ class LearnerNode(Node):
             return
         first = self.session.info is None
         try:
-            line = self.session.add_env(info)
+            self.session.add_env(info)
+        except InvalidMessage as error:  # one env node too many
+            self.drops.drop(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
+            return
         except (ConfigError, PolicyFileError) as error:
             self.failure = error  # run_node ends the run with this one line, exit status 2
             return
-        if line:
-            (self.get_logger().info if first or 'now' in line else self.get_logger().warning)(line)
         if first and self.replay is not None:
             if not hasattr(self.session.agent, 'gradient_step'):
                 self.failure = ConfigError(f'parameter replay = true: algorithm {self.config.algorithm!r} does not '

@@ -71,7 +71,7 @@ class RegretSums:
 class LearnerSession:
     """:param build_agent: builds the algorithm for an env description (the registry entry's builder).
     :param log: where progress lines and notices go.
-    :param warn: where a failed save is reported (once per distinct error).
+    :param warn: where a failed save (once per distinct error) and an env of another problem are reported.
     :param clock: monotonic seconds, injected so tests need no sleeping.
     """
 
@@ -99,14 +99,14 @@ class LearnerSession:
     def training(self) -> bool:
         return self.plan.train and not self.done
 
-    def add_env(self, info: EnvInfo) -> str | None:
-        """Take an env node's description; returns a line worth logging, if any."""
+    def add_env(self, info: EnvInfo) -> None:
+        """Take an env node's description: the first builds the agent, later ones widen the env ranges."""
         if self.info is not None:
             if not info.same_problem(self.info):
-                return f'ignored an env node serving another problem: {info}'
-            if self.envs.add(info):
-                return f'learning from envs {self.envs} now'
-            return None
+                self.warn(f'ignored an env node serving another problem: {info}')
+            elif self.envs.add(info):
+                self.log(f'learning from envs {self.envs} now')
+            return
         self.agent = self.build_agent(info)
         if not self.plan.train:
             restore(self.agent, self.plan.policy_path, self.plan.algorithm)
@@ -116,7 +116,7 @@ class LearnerSession:
         self.info = info
         self.envs.add(info)
         self.builder = TransitionBuilder(info.action_size)
-        return f'{"train" if self.plan.train else "eval"}: {self.plan.algorithm} on {info.env} x{info.num_envs}'
+        self.log(f'{"train" if self.plan.train else "eval"}: {self.plan.algorithm} on {info.env} x{info.num_envs}')
 
     def _resume(self) -> None:
         """Go on from the last checkpoint: the arrays, the exploration schedule and the step count."""

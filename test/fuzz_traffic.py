@@ -55,9 +55,6 @@ FROZEN_LAKE = EnvInfo(env='FrozenLake-v1', num_envs=4, observation_size=1, num_a
 REPLAY_EXTRA_KINDS = {'request over the rate', 'request of one client too many', 'another problem',
                       'too many env nodes', 'before env_info'}
 """What a replay node counts beyond the contract: its rate limit, and env descriptions it cannot serve."""
-LEARNER_LOGGER = ("learner_node.py:106 on_env_info logs with info and with warning from one call site; rclpy "
-                  "then raises 'Logger severity cannot be changed between calls' in the callback: an env_info of "
-                  "the same problem elsewhere, then one of another env, kills the learner (exit 1)")
 SUMMARY = re.compile(r'(\d+) (.+?) on (/[\w/]+)(?:, |$)')
 
 

@@ -39,7 +39,6 @@ from fuzz_traffic import (
     BURST,
     FROZEN_LAKE,
     GAMMA,
-    LEARNER_LOGGER,
     REPLAY_EXTRA_KINDS,
     SPEC,
     WAIT,
@@ -117,8 +116,6 @@ def test_env_sim_takes_hostile_actions_and_still_steps(launch, probe):
 
 
 
-@pytest.mark.xfail(strict=True, reason=LEARNER_LOGGER + '; and learner_node.py:88 builds ReplayClient without '
-                   'drops=self.drops, so refused replay batches are missing from the learner\'s dropped: summary')
 def test_learner_takes_hostile_steps_env_infos_ground_truth_and_replay_batches(launch, probe):
     learner = launch('learner', {'log_every': 10**6, 'replay': True, 'replay_updates': 2})
     topics = {STEP_TOPIC: Float64MultiArray, ENV_INFO_TOPIC: String, GROUND_TRUTH_TOPIC: Float64MultiArray,
@@ -249,8 +246,6 @@ def test_recorder_records_every_hostile_message_and_closes_a_readable_bag(launch
     assert counts == traffic.sent
 
 
-@pytest.mark.xfail(strict=True, reason='spec_bridge_node.py:186-191 on_action applies an answer to a step not offered '
-                   'yet (step + 1000, any episode): answered jumps ahead and every real answer after it is stale')
 def test_spec_bridge_takes_hostile_robot_messages_and_actions(launch, probe):
     bridge = launch('spec_bridge', {'spec': str(SPEC)})
     traffic = Traffic(probe, {ACTION_TOPIC: Float64MultiArray, '/odom': Odometry, '/goal': PointStamped}, [bridge])
@@ -303,11 +298,11 @@ def test_spec_bridge_takes_hostile_robot_messages_and_actions(launch, probe):
     burst()
     for msg in steps:
         decode_step(msg, info)  # strict: whatever the robot sent, the bridge never offers a broken step
-    check_stopped_cleanly(bridge, traffic.expected, extra_kinds={'stale'}, lenient_topics={'/odom', '/goal'})
+    check_stopped_cleanly(bridge, traffic.expected, extra_kinds={'stale', 'not offered'},
+                          lenient_topics={'/odom', '/goal'})
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=LEARNER_LOGGER)
 def test_training_under_hostile_traffic_on_every_topic_still_reaches_95_percent(launch, probe, tmp_path):
     env = launch('env_sim', {'env': 'FrozenLake-v1', 'num_envs': 64, 'resend_period': 0.2})
     replay = launch('replay_buffer', {})
@@ -362,7 +357,7 @@ def test_training_under_hostile_traffic_on_every_topic_still_reaches_95_percent(
     check_stopped_cleanly(env, Counter({key: count for key, count in traffic.expected.items()
                                         if key[0] == ACTION_TOPIC}), extra_kinds={'stale', 'duplicate'})
     check_stopped_cleanly(replay, Counter({key: count for key, count in traffic.expected.items()
-                                           if key[0] in (STEP_TOPIC, REPLAY_REQUEST_TOPIC)}),
+                                           if key[0] in (STEP_TOPIC, REPLAY_REQUEST_TOPIC, ENV_INFO_TOPIC)}),
                           extra_kinds=REPLAY_EXTRA_KINDS, lenient_topics={STEP_TOPIC})
     arrays, _ = load_arrays(tmp_path / 'policy')
     learned, optimal = frozen_lake_values(arrays['q_values'])

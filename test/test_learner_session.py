@@ -89,12 +89,15 @@ def test_session_answers_a_repeated_step_with_the_same_actions():
 
 
 def test_session_widens_env_ranges_for_a_second_env_node_and_ignores_another_problem():
-    learner = session(SessionPlan('q_learning'))
+    lines: list[str] = []
+    learner = session(SessionPlan('q_learning'), log=lines)
     learner.add_env(HALLWAY)
     second = EnvInfo(**{**HALLWAY.__dict__, 'first_env_index': 1000})
-    assert 'now' in learner.add_env(second)
+    learner.add_env(second)
+    assert lines[-1] == 'learning from envs [0, 4), [1000, 1004) now'
     other = EnvInfo(env='gridworld', num_envs=4, observation_size=1, num_actions=4, num_states=30)
-    assert 'another problem' in learner.add_env(other)
+    learner.add_env(other)
+    assert 'another problem' in lines[-1]
     assert learner.envs.contains(np.array([0, 3, 4, 1000, 1003, 1004])).tolist() == [1, 1, 0, 1, 1, 0]
 
 
