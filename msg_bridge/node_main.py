@@ -26,6 +26,7 @@ from collections.abc import Callable
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
@@ -55,7 +56,11 @@ def run_node(build: Callable[[], Node], args: list[str] | None = None) -> int:
     """Run a node until a signal, an external shutdown or ``node.finished``; returns the exit status."""
     # Python's own handlers, not rclpy's: the context stays valid until close() has
     # logged, saved and published its last words.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except _rclpy.RCLError as error:  # e.g. "-p env:=": rcl cannot parse the ROS arguments
+        print(f'error: {str(error).split(", at ")[0]}', file=sys.stderr)
+        return 2
     signal.signal(signal.SIGINT, _StopRequest.handle)
     signal.signal(signal.SIGTERM, _StopRequest.handle)
     node = None

@@ -7,7 +7,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 __all__ = [
     'STEP_TOPIC', 'ACTION_TOPIC', 'ENV_INFO_TOPIC', 'REPLAY_REQUEST_TOPIC', 'REPLAY_BATCH_TOPIC',
     'GROUND_TRUTH_TOPIC',
-    'stream_qos', 'latched_qos',
+    'stream_qos', 'latched_qos', 'ENV_INFO_HEARD',
 ]
 
 STEP_TOPIC = '/rl/step'
@@ -26,9 +26,17 @@ def stream_qos(depth: int = 100) -> QoSProfile:
     )
 
 
-def latched_qos() -> QoSProfile:
-    """The env description: the last one is delivered to every subscriber that joins later."""
+ENV_INFO_HEARD = 64
+"""A subscriber's history of env descriptions: one per env node may arrive at once, and depth 1 would keep one."""
+
+
+def latched_qos(depth: int = 1) -> QoSProfile:
+    """The env description: the last one is delivered to every subscriber that joins later.
+
+    :param depth: 1 for the env node that publishes it; ``ENV_INFO_HEARD`` for a node that
+        listens to several env nodes, whose descriptions must not overwrite each other unread.
+    """
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=1,
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
     )

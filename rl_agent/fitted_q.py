@@ -30,7 +30,7 @@ from msg_bridge import bag
 from msg_bridge.bag_cli import warnings_as_lines
 from msg_bridge.config import describe
 from msg_bridge.contract import EnvInfo
-from msg_bridge.errors import BagError, ConfigError, PolicyFileError, RlError
+from msg_bridge.errors import BagError, ConfigError, InvalidMessage, PolicyFileError, RlError
 from msg_bridge.outputs import check_writable
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.fitted_q import (
@@ -262,10 +262,32 @@ def load_policy(policy_dir: str | Path) -> tuple[FittedQAgent, dict]:
     arrays, metadata = load_arrays(path)
     if metadata.get('algorithm') != 'fitted_q':
         raise PolicyFileError(f'{path}: holds a {metadata.get("algorithm")!r} policy, not a fitted_q one')
-    config = FittedQConfig(**metadata['config'])
-    agent = FittedQAgent(metadata['num_actions'], metadata['num_states'], config)
+    info = _policy_env(path, metadata)
+    num_actions, num_states = metadata.get('num_actions'), metadata.get('num_states')
+    if not _count(num_actions) or not (num_states is None or _count(num_states)):
+        raise PolicyFileError(f'{path}: num_actions = {num_actions!r}, num_states = {num_states!r}: expected '
+                              'positive integers (num_states may be null)')
+    try:
+        config = FittedQConfig(**metadata['config'])
+    except (KeyError, TypeError, ConfigError) as error:
+        raise PolicyFileError(f'{path}: config is not a fitted_q config ({error})') from None
+    agent = FittedQAgent(num_actions, num_states, config, info.observation_size if info else None)
     agent.load_state(arrays)
     return agent, metadata
+
+
+def _count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and 0 < value <= 1 << 31
+
+
+def _policy_env(path: Path, metadata: dict) -> EnvInfo | None:
+    """The env a policy was fitted for, as its metadata names it (None for a spec-fitted one)."""
+    if not metadata.get('env'):
+        return None
+    try:
+        return EnvInfo.from_dict(metadata['env'], f'{path}: env')
+    except InvalidMessage as error:
+        raise PolicyFileError(str(error)) from None
 
 
 def evaluate(policy_dir: str | Path, bags: list[str], *, episodes: int = 200, seed: int = 0) -> dict:
@@ -273,7 +295,7 @@ def evaluate(policy_dir: str | Path, bags: list[str], *, episodes: int = 200, se
     agent, metadata = load_policy(policy_dir)
     config = agent.config
     report: dict = {'regressor': agent.q.kind, 'gamma': config.gamma}
-    info = EnvInfo(**metadata['env']) if metadata.get('env') else None
+    info = _policy_env(Path(policy_dir), metadata)
     if bags:
         dataset = load_dataset(bags)
         policy = functools.partial(agent.act, explore=False)

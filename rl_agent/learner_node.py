@@ -29,7 +29,15 @@ from msg_bridge.errors import ConfigError, InvalidMessage, PolicyFileError
 from msg_bridge.node_main import run_node
 from msg_bridge.outputs import check_writable
 from msg_bridge.params import declare_config
-from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, GROUND_TRUTH_TOPIC, STEP_TOPIC, latched_qos, stream_qos
+from msg_bridge.topics import (
+    ACTION_TOPIC,
+    ENV_INFO_HEARD,
+    ENV_INFO_TOPIC,
+    GROUND_TRUTH_TOPIC,
+    STEP_TOPIC,
+    latched_qos,
+    stream_qos,
+)
 from rl_agent.algorithms import ALGORITHMS, algorithm_entry
 from rl_agent.learner_session import LearnerSession, SessionPlan
 from rl_agent.policy_file import load_arrays
@@ -83,7 +91,7 @@ class LearnerNode(Node):
         self.drops = DropCounter(logger.warning)
         depth = config.qos_depth
         self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
-        self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos())
+        self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos(ENV_INFO_HEARD))
         self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth))
         self.create_subscription(Float64MultiArray, GROUND_TRUTH_TOPIC, self.on_ground_truth, stream_qos(depth))
         self.create_timer(RETRY_PERIOD, self.session.tick)

@@ -62,6 +62,7 @@ from msg_bridge.node_main import run_node
 from msg_bridge.outputs import check_writable, describe_write_error
 from msg_bridge.params import declare_config
 from msg_bridge.topics import (
+    ENV_INFO_HEARD,
     ENV_INFO_TOPIC,
     REPLAY_BATCH_TOPIC,
     REPLAY_REQUEST_TOPIC,
@@ -134,7 +135,7 @@ class ReplayNode(Node):
         self.file = read_replay(self.path, self.config.capacity) if self.path and self.path.exists() else None
         depth = self.config.qos_depth
         self.batch_publisher = self.create_publisher(Float64MultiArray, REPLAY_BATCH_TOPIC, stream_qos(depth))
-        self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos())
+        self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos(ENV_INFO_HEARD))
         self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth))
         self.create_subscription(Float64MultiArray, REPLAY_REQUEST_TOPIC, self.on_request, stream_qos(depth))
         self.create_service(Trigger, '~/stats', self.on_stats)

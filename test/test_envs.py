@@ -191,8 +191,6 @@ def test_env_sim_exits_2_with_one_line_for_a_bad_env(launch, parameters, match):
     assert 'Zen of Python' not in output
 
 
-@pytest.mark.xfail(strict=True, reason='rclpy.init refuses `-p env:=` with an RCLError before run_node catches '
-                                       'anything: run_node (msg_bridge/node_main.py) must turn it into one line')
 def test_env_sim_exits_2_with_one_line_for_an_empty_parameter_value(launch):
     node = launch('env_sim', {'env': ''})
     node.process.wait(timeout=30)

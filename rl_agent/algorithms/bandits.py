@@ -29,9 +29,9 @@ import numpy as np
 
 from msg_bridge.config import option, validate
 from msg_bridge.contract import EnvInfo
+from msg_bridge.env_slots import EnvSlots, grow_rows
 from msg_bridge.errors import ConfigError, PolicyFileError
 from msg_bridge.transitions import Transitions
-from rl_agent.algorithms.env_slots import EnvSlots, grow_rows
 from rl_agent.algorithms.q_learning import epsilon_greedy
 from rl_agent.policy_file import check_nonnegative
 

@@ -36,9 +36,9 @@ import numpy as np
 
 from msg_bridge.config import option, validate
 from msg_bridge.contract import EnvInfo
+from msg_bridge.env_slots import EnvSlots, grow_rows
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
-from rl_agent.algorithms.env_slots import EnvSlots, grow_rows
 
 __all__ = ['PolicySearchConfig', 'PolicySearch', 'Features', 'softmax', 'build_policy_search']
 
