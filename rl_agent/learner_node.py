@@ -17,13 +17,16 @@ cumulative regret with each progress line.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
+import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 
 from msg_bridge.codec import accept_steps, decode_env_info, decode_ground_truth, encode_action
 from msg_bridge.config import option, validate
+from msg_bridge.contract import RowFaults
 from msg_bridge.drops import DropCounter
 from msg_bridge.errors import ConfigError, InvalidMessage, PolicyFileError
 from msg_bridge.node_main import run_node
@@ -45,6 +48,9 @@ from rl_agent.replay_node import ReplayClient, max_batch_size
 
 __all__ = ['LearnerConfig', 'LearnerNode', 'main']
 
+MAX_HELD = 64
+"""Env nodes whose newest step is kept while their description is on its way."""
+OUT_OF_RANGE = 'env_index out of range'
 RETRY_PERIOD = 1.0  # seconds between looks at a checkpoint a full disk refused
 
 
@@ -88,6 +94,7 @@ class LearnerNode(Node):
                                       logger.info, logger.error)
         self.early_step: Float64MultiArray | None = None
         self.failure: Exception | None = None
+        self.held: OrderedDict[float, tuple[Float64MultiArray, RowFaults]] = OrderedDict()  # by first env index
         self.drops = DropCounter(logger.warning)
         depth = config.qos_depth
         self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
@@ -114,6 +121,7 @@ class LearnerNode(Node):
             self.drops.drop(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
             return
         first = self.session.info is None
+        known_ranges = len(self.session.envs.ranges)
         try:
             self.session.add_env(info)
         except InvalidMessage as error:  # one env node too many
@@ -135,6 +143,8 @@ class LearnerNode(Node):
             self.replay.info = info
         if first and self.early_step is not None:
             self.on_step(self.early_step)
+        if len(self.session.envs.ranges) > known_ranges:
+            self.answer_held()
 
     def on_step(self, msg: Float64MultiArray) -> None:
         session = self.session
@@ -150,6 +160,9 @@ class LearnerNode(Node):
         except InvalidMessage as error:
             self.drops.drop(STEP_TOPIC, error.kind, f'dropped a step message: {error}')
             return
+        if not len(batch) and set(faults.counts) == {OUT_OF_RANGE}:
+            self.hold(msg, faults)
+            return
         self.drops.faults(STEP_TOPIC, faults, 'dropped step rows')
         actions = session.answer(batch)
         if actions is None:
@@ -157,6 +170,24 @@ class LearnerNode(Node):
         self.action_publisher.publish(encode_action(actions))
         if self.replay is not None and session.training:
             self.replay.request(self.config.replay_updates)
+
+    def hold(self, msg: Float64MultiArray, faults: RowFaults) -> None:
+        """Keep the newest step of an env node not heard of yet: its description may be a heartbeat behind.
+
+        It is answered as soon as that description arrives, instead of a resend period later; what is
+        still held when more env nodes than ``MAX_HELD`` wait, or at the end, counts as out of range.
+        """
+        first_env = float(np.frombuffer(msg.data, dtype=np.float64, count=1)[0])
+        self.held.pop(first_env, None)
+        self.held[first_env] = (msg, faults)
+        if len(self.held) > MAX_HELD:
+            _, (_, dropped) = self.held.popitem(last=False)
+            self.drops.faults(STEP_TOPIC, dropped, 'dropped step rows')
+
+    def answer_held(self) -> None:
+        held, self.held = self.held, OrderedDict()
+        for msg, _ in held.values():
+            self.on_step(msg)
 
     def on_ground_truth(self, msg: Float64MultiArray) -> None:
         if self.session.info is None:
@@ -169,6 +200,8 @@ class LearnerNode(Node):
         self.session.add_ground_truth(truth)
 
     def close(self) -> None:
+        for _, faults in self.held.values():
+            self.drops.faults(STEP_TOPIC, faults, 'dropped step rows')
         session = self.session
         if not session.done or session.saves.owed:
             session.save()

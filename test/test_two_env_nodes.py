@@ -26,7 +26,10 @@ ENVS_PER_NODE = 8
 NODES = ({'first_env_index': 0, 'seed': 11}, {'first_env_index': 1000, 'seed': 12})
 MEANS = np.array([0.1, 0.3, 0.5, 0.7, 0.9])
 PULLS = 300
-"""Fewest pulls each env of each node must have made; the run lasts long enough for a node heard late."""
+"""Fewest pulls each env of each node must have made."""
+LATE = 30_000
+"""Steps one node may make alone: a learner may hear the other node's latched env_info only at the next DDS
+heartbeat of its writer (about 3 s in Fast DDS), and max_steps counts the steps of both."""
 TRAINED = r'training done after \d+ steps'
 
 
@@ -46,11 +49,11 @@ def train(launch, tmp_path, env: dict, learner: dict, max_steps: int) -> None:
     assert process.process.returncode == 0 and 'Traceback' not in process.output(), process.output()
 
 
-@pytest.mark.parametrize('algorithm', ['ucb1', 'thompson', 'epsilon_greedy'])
+@pytest.mark.parametrize('algorithm', ['ucb1'])  # thompson and epsilon_greedy share its per-env slots (in-process tests)
 def test_bandits_learn_every_env_of_both_nodes_in_its_own_row(launch, tmp_path, algorithm):
     env = {'env': 'bernoulli_bandit', 'max_episode_steps': 100_000,
            'env_options': f"'{{means: {MEANS.tolist()}}}'"}
-    train(launch, tmp_path, env, {'algorithm': algorithm, 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS)
+    train(launch, tmp_path, env, {'algorithm': algorithm, 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS + LATE)
     arrays, _ = load_arrays(tmp_path / 'policy')
     order = np.argsort(arrays['env_index'])
     assert arrays['env_index'][order].tolist() == [*env_indices(NODES[0]), *env_indices(NODES[1])]
@@ -66,7 +69,7 @@ def test_bandits_learn_every_env_of_both_nodes_in_its_own_row(launch, tmp_path, 
 
 def test_linucb_learns_each_contextual_env_of_both_nodes(launch, tmp_path):
     train(launch, tmp_path, {'env': 'contextual_bandit', 'max_episode_steps': 100_000},
-          {'algorithm': 'linucb', 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS)
+          {'algorithm': 'linucb', 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS + LATE)
     info = EnvInfo('contextual_bandit', ENVS_PER_NODE, 5, num_actions=10)
     entry = ALGORITHMS['linucb']
     agent = entry.build(info, entry.config())
@@ -88,7 +91,7 @@ def test_linucb_learns_each_contextual_env_of_both_nodes(launch, tmp_path):
 def test_policy_search_finite_differences_learn_from_both_nodes(launch, tmp_path):
     learner = {'algorithm': 'policy_search', 'estimator': 'finite_difference', 'learning_rate': 0.01,
                'episodes_per_update': 2, 'perturbation': 1.0, 'gamma': 0.99, 'seed': 0}
-    train(launch, tmp_path, {'env': 'hallway'}, learner, 20_000)
+    train(launch, tmp_path, {'env': 'hallway'}, learner, 20_000 + LATE)
     arrays, metadata = load_arrays(tmp_path / 'policy')
     entry = ALGORITHMS['policy_search']
     agent = entry.build(EnvInfo('hallway', 2 * ENVS_PER_NODE, 1, num_actions=2, num_states=11), entry.config())
