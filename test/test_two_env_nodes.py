@@ -49,7 +49,7 @@ def train(launch, tmp_path, env: dict, learner: dict, max_steps: int) -> None:
     assert process.process.returncode == 0 and 'Traceback' not in process.output(), process.output()
 
 
-@pytest.mark.parametrize('algorithm', ['ucb1'])  # thompson and epsilon_greedy share its per-env slots (in-process tests)
+@pytest.mark.parametrize('algorithm', ['ucb1'])  # thompson, epsilon_greedy: same slots, in-process
 def test_bandits_learn_every_env_of_both_nodes_in_its_own_row(launch, tmp_path, algorithm):
     env = {'env': 'bernoulli_bandit', 'max_episode_steps': 100_000,
            'env_options': f"'{{means: {MEANS.tolist()}}}'"}
