@@ -30,14 +30,16 @@ from hypothesis import strategies as st
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from msg_bridge.codec import accept_actions, accept_steps, decode_action, decode_step
-from msg_bridge.contract import EnvInfo, EnvRanges
+from msg_bridge.contract import EnvInfo, EnvRanges, step_faults
 from msg_bridge.errors import InvalidMessage
 
 EXAMPLES = int(os.environ.get('HYPOTHESIS_EXAMPLES', '300'))
 NAN, INF = float('nan'), float('inf')
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
 JUNK_ID = st.sampled_from([-1.0, 0.5, 2.0**53, 2.0**53 - 1, -0.0, NAN, INF, -INF, 1e300])
-JUNK_FLAG = st.sampled_from([0.5, 2.0, -1.0, NAN, INF])
+JUNK_FLAG = st.sampled_from([0.5, 2.0, -1.0, NAN, INF, 1.0])  # 1.0 is junk on step 0 only
+JUNK_REWARD = st.sampled_from([NAN, INF, -INF, 1e308, 1.5])  # 1.5 is junk on step 0 only
+JUNK_STATE = st.sampled_from([-1.0, 0.5, 2.5, 6.0, 1e300, NAN, -INF])
 JUNK_VALUE = st.sampled_from([NAN, INF, -INF, -1.0, 0.5, 2.5, 3.0, 6.0, 1e300])
 
 
@@ -54,14 +56,14 @@ class Problem:
 
 
 @st.composite
-def problems(draw) -> Problem:
+def problems(draw, with_info: bool = False) -> Problem:
     action_size, observation_size = draw(st.integers(1, 2)), draw(st.integers(1, 2))
     spans = draw(st.lists(st.tuples(st.integers(0, 6), st.integers(1, 3)), min_size=1, max_size=3))
     info = None
-    if draw(st.integers(0, 4)):
+    if with_info or draw(st.integers(0, 4)):
         info = EnvInfo(env='prop', num_envs=spans[0][1], first_env_index=spans[0][0],
                        observation_size=observation_size, action_size=action_size,
-                       num_actions=draw(st.sampled_from([None, 3])), num_states=draw(st.sampled_from([None, 6])))
+                       num_actions=draw(st.sampled_from([3, None, 3])), num_states=draw(st.sampled_from([6, None, 6])))
     envs, ranges = None, None
     if draw(st.booleans()):
         envs = EnvRanges()
@@ -78,36 +80,52 @@ def rarely(draw) -> bool:
     return draw(st.integers(0, 29)) == 29
 
 
-def cell(draw, good: st.SearchStrategy, junk: st.SearchStrategy) -> float:
-    """Mostly a good value, one time in ten a junk one."""
-    return draw(junk if draw(st.integers(0, 9)) == 0 else good)
+def cell(draw, good: st.SearchStrategy, junk: st.SearchStrategy, noisy: bool) -> float:
+    """A good value; in a noisy message, one time in ten a junk one."""
+    return draw(junk if noisy and draw(st.integers(0, 9)) == 0 else good)
+
+
+def junk_for(column: int, kind: str, action_size: int = 1, ranges: list | None = None) -> st.SearchStrategy:
+    """Junk fit for a column: ids, flags, rewards and states get their own near misses."""
+    if column == 0:
+        edges = [float(edge) for first, limit in ranges or [] for edge in (first - 1, limit) if edge >= 0]
+        return st.one_of(JUNK_ID, st.sampled_from(edges or [0.0]), st.integers(0, 10).map(float))
+    if column < 3:
+        return JUNK_ID
+    if kind == 'step' and column == 3:
+        return JUNK_REWARD
+    if kind == 'step' and column in (4, 5):
+        return JUNK_FLAG
+    return JUNK_STATE if kind == 'step' and column >= 6 + action_size else JUNK_VALUE
 
 
 def env_index(problem: Problem) -> st.SearchStrategy:
-    """Mostly an announced env index, so that the later rules get rows to judge; else any small one."""
+    """An announced env index, so that the later rules get rows to judge (junk: any small one, or worse)."""
     if problem.ranges is None:
         return st.integers(0, 8).map(float)
-    inside = st.sampled_from([float(index) for first, limit in problem.ranges for index in range(first, limit)])
-    return st.one_of(inside, inside, inside, st.integers(0, 10).map(float))
+    return st.sampled_from([float(index) for first, limit in problem.ranges for index in range(first, limit)])
 
 
-def step_row(draw, problem: Problem, action_size: int, observation_size: int) -> list[float]:
+def step_row(draw, problem: Problem, action_size: int, observation_size: int, noisy: bool) -> list[float]:
     info = problem.info
-    small_id, flag = st.integers(0, 8).map(float), st.sampled_from([0.0, 1.0])
+    # Step 0 (a reset) one row in six: hypothesis leans to small integers, so they are listed.
+    small_id, step = st.integers(0, 8).map(float), st.sampled_from([3.0, 1.0, 2.0, 5.0, 0.0, 2.0**53 - 1])
+    flag = st.sampled_from([0.0, 1.0])
     action = st.sampled_from([0.0, 1.0, 2.0]) if info and info.num_actions else st.floats(-5, 5)
     observation = st.integers(0, 5).map(float) if info and info.num_states else st.floats(-5, 5)
-    return ([cell(draw, env_index(problem), JUNK_ID)] + [cell(draw, small_id, JUNK_ID) for _ in range(2)]
-            + [cell(draw, st.floats(-10, 10), JUNK_VALUE)]
-            + [cell(draw, flag, JUNK_FLAG) for _ in range(2)]
-            + [cell(draw, action, JUNK_VALUE) for _ in range(action_size)]
-            + [cell(draw, observation, JUNK_VALUE) for _ in range(observation_size)])
+    return ([cell(draw, env_index(problem), junk_for(0, 'step'), noisy)]
+            + [cell(draw, small_id, JUNK_ID, noisy), cell(draw, step, JUNK_ID, noisy)]
+            + [cell(draw, st.floats(-10, 10), junk_for(3, 'step'), noisy)]
+            + [cell(draw, flag, JUNK_FLAG, noisy) for _ in range(2)]
+            + [cell(draw, action, JUNK_VALUE, noisy) for _ in range(action_size)]
+            + [cell(draw, observation, JUNK_STATE, noisy) for _ in range(observation_size)])
 
 
-def action_row(draw, problem: Problem, action_size: int) -> list[float]:
+def action_row(draw, problem: Problem, action_size: int, noisy: bool) -> list[float]:
     info = problem.info
     action = st.sampled_from([0.0, 1.0, 2.0]) if info and info.num_actions else st.floats(-5, 5)
-    return ([cell(draw, st.integers(0, 8).map(float), JUNK_ID) for _ in range(3)]
-            + [cell(draw, action, JUNK_VALUE) for _ in range(action_size)])
+    return ([cell(draw, st.integers(0, 8).map(float), JUNK_ID, noisy) for _ in range(3)]
+            + [cell(draw, action, JUNK_VALUE, noisy) for _ in range(action_size)])
 
 
 def keep_the_reset_rule(data: np.ndarray, action_size: int) -> None:
@@ -120,6 +138,33 @@ def keep_the_reset_rule(data: np.ndarray, action_size: int) -> None:
     data[~first] = later
 
 
+def near_miss_reset(draw, row: np.ndarray, action_size: int) -> None:
+    """Make a row a reset (step 0), then perhaps spoil it: a reward, a flag or an action where none belongs."""
+    row[2:6] = 0.0
+    row[6:6 + action_size] = NAN
+    row[draw(st.integers(3, 5 + action_size))] = draw(st.sampled_from([1.0, 1.5, -0.0, 0.0, -2.0]))
+
+
+def spoil_one(draw, data: np.ndarray, kind: str, action_size: int, problem: Problem) -> None:
+    """Put one junk cell (or, in a step row, a near miss of a reset) in otherwise good rows."""
+    row, column = draw(st.integers(0, len(data) - 1)), draw(st.integers(0, data.shape[1] - 1))
+    if kind == 'step' and draw(st.integers(0, 3)) == 0:
+        near_miss_reset(draw, data[row], action_size)
+    else:
+        data[row, column] = draw(junk_for(column, kind, action_size, problem.ranges))
+
+
+@st.composite
+def lone_faults(draw):
+    """Good step rows of a problem with an env description, but for one junk cell: the quick path's case."""
+    problem = draw(problems(with_info=True))
+    data = np.array([step_row(draw, problem, problem.action_size, problem.observation_size, False)
+                     for _ in range(draw(st.integers(1, 6)))])
+    keep_the_reset_rule(data, problem.action_size)
+    spoil_one(draw, data, 'step', problem.action_size, problem)
+    return problem, data
+
+
 @st.composite
 def messages(draw, kind: str):
     """A step or action message for a random problem: (problem, msg, rows sent, action size, layout broken)."""
@@ -129,6 +174,8 @@ def messages(draw, kind: str):
     broken = info is not None and (action_size != info.action_size
                                    or (kind == 'step' and observation_size != info.observation_size))
     count = draw(st.integers(0, 6))
+    # Clean, one junk cell (a lone fault in a message that is otherwise good), or junk anywhere.
+    mode = draw(st.sampled_from(['one', 'clean', 'one', 'many']))
     if rarely(draw):
         label = draw(st.text(alphabet='abenvx_,[]0123456789', max_size=60))  # never a valid label: no 'p'
         width, broken = draw(st.integers(0, 9)), True
@@ -136,13 +183,17 @@ def messages(draw, kind: str):
     elif kind == 'step':
         label = ('env_index,episode,step,reward,terminated,truncated,'
                  f'action[{action_size}],obs[{observation_size}]')
-        data = np.array([step_row(draw, problem, action_size, observation_size) for _ in range(count)])
+        data = np.array([step_row(draw, problem, action_size, observation_size, mode == 'many')
+                         for _ in range(count)])
         data = data.reshape(count, 6 + action_size + observation_size)
         if draw(st.integers(0, 3)):
             keep_the_reset_rule(data, action_size)
     else:
         label = f'env_index,episode,step,action[{action_size}]'
-        data = np.array([action_row(draw, problem, action_size) for _ in range(count)]).reshape(count, 3 + action_size)
+        data = np.array([action_row(draw, problem, action_size, mode == 'many') for _ in range(count)])
+        data = data.reshape(count, 3 + action_size)
+    if mode == 'one' and data.size:
+        spoil_one(draw, data, kind if label.startswith('env_index') else 'junk', action_size, problem)
     width = data.shape[1]
     row_label, count_delta, width_delta = 'rows' if rarely(draw) else 'env', rarely(draw), rarely(draw)
     one_dim, offset = rarely(draw), int(rarely(draw))
@@ -261,3 +312,13 @@ def test_accept_actions_keeps_exactly_the_rows_that_keep_the_rules(case):
     else:
         with pytest.raises(InvalidMessage):
             decode_action(msg, problem.info)
+
+
+@pytest.mark.filterwarnings('error')
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(lone_faults())
+def test_step_faults_judges_a_lone_fault_as_the_rules_do(case):
+    problem, rows = case
+    faults = step_faults(rows, problem.action_size, problem.info, problem.envs)
+    assert_faults_match(faults, rows, [step_rules_broken(row, problem, problem.action_size) for row in rows])
+    assert len(faults.counts) <= 1 and sum(faults.counts.values()) <= 1

@@ -143,6 +143,15 @@ def test_step_faults_marks_exactly_the_corrupted_rows_and_counts_each_kind(seed)
     assert raised.value.kind in faults.counts and str(raised.value) == faults.first[raised.value.kind]
 
 
+@pytest.mark.parametrize('kind,field,value', STEP_CORRUPTIONS)
+def test_step_faults_finds_a_lone_fault_in_an_otherwise_clean_message(kind, field, value):
+    rows = clean_step_rows(TABULAR, 8, seed=9)
+    corrupt_step_row(rows[5], field, value)
+    faults = step_faults(rows, 1, TABULAR)
+    assert faults.ok.tolist() == [True] * 5 + [False, True, True]
+    assert faults.counts == {kind: 1} and explanation(kind, field, 5, value) in faults.first[kind]
+
+
 def test_step_faults_explains_in_one_sentence_naming_the_announced_range():
     rows = clean_step_rows(TABULAR, 5, seed=0)
     rows[3, ENV_INDEX] = 16.0
