@@ -12,7 +12,11 @@ description and set of announced env ranges. For every message:
   them, and every dropped row breaks at least one rule: the one its kind names;
 - ``decode_step`` / ``decode_action`` (strict) raise exactly when a row is bad.
 
-Bounded in CI; ``HYPOTHESIS_EXAMPLES=5000`` runs more examples per test.
+Half the messages are good rows but for one junk cell or a near miss of a
+reset, and a third test feeds such rows to ``step_faults`` directly: a lone
+fault is what the contract's quick whole-array check of a clean message must
+not wave through. Bounded in CI (300 examples each, a few seconds);
+``HYPOTHESIS_EXAMPLES=5000`` runs more.
 """
 
 from __future__ import annotations
