@@ -76,11 +76,12 @@ def test_nodes_warn_once_per_kind_count_the_rest_and_keep_training(launch, probe
         'dropped a step message: step message: layout.dim has 1 dimensions',
         'dropped step rows: step message: reward in row 0 is nan',
         'dropped step rows: step message: obs in row 0 is inf',
-        'dropped step rows: step message: env_index is 99.0 in row 0, outside the announced [0, 4)',
         'dropped an env description: env_info message: not JSON',
     ]
-    probe.spin_until(lambda: all(line in env.output() for line in env_warnings), 10, 'action warnings')
-    probe.spin_until(lambda: all(line in learner.output() for line in learner_warnings), 10, 'step warnings')
+    # A step of env indices no env node announced is held until its env_info arrives; at the end it is dropped.
+    held_warning = 'dropped step rows: step message: env_index is 99.0 in row 0, outside the announced [0, 4)'
+    wait_for_lines(probe, env, env_warnings)
+    wait_for_lines(probe, learner, learner_warnings)
     before = int(learner.wait_for(r'episodes=(\d+)', timeout=5).group(1))
     learner.wait_for(rf'episodes=(?!{before}\b)\d+', timeout=30)  # still training after all that
     for node in (learner, env):
@@ -90,22 +91,32 @@ def test_nodes_warn_once_per_kind_count_the_rest_and_keep_training(launch, probe
     env_log, learner_log = env.output(), learner.output()
     for line in env_warnings:
         assert env_log.count(line) == 1, line
-    for line in learner_warnings:
+    for line in learner_warnings + [held_warning]:
         assert learner_log.count(line) == 1, line
     # A resent step answered again is a duplicate, which real traffic may cause; nothing else was dropped.
     assert dropped(env_log) - {'duplicate'} == {
         f'{REPEATS} {kind} on /rl/action'
         for kind in ('layout.dim', 'action not finite', 'action out of range', 'env_index invalid', 'stale')
     }
-    # The env description is latched with depth 1: a reader may keep only the last of a quick burst.
+    # The env description is latched with depth 1: a reader may keep only the last of a quick burst. The
+    # learner holds only the newest step of an env it has not heard of, so repeats of it may count once.
     learner_dropped = dropped(learner_log)
-    infos = [entry for entry in learner_dropped if entry.endswith(' on /rl/env_info')]
-    assert len(infos) == 1 and re.fullmatch(rf'[1-{REPEATS}] env_info invalid on /rl/env_info', infos[0]), infos
-    assert learner_dropped - set(infos) == {
-        f'{REPEATS} {kind} on /rl/step'
-        for kind in ('layout.dim', 'reward not finite', 'obs not finite', 'env_index out of range')
+    bursts = [entry for entry in learner_dropped if entry.endswith((' on /rl/env_info', ' out of range on /rl/step'))]
+    assert sorted(re.sub(rf'^[1-{REPEATS}] ', '', entry) for entry in bursts) == [
+        'env_index out of range on /rl/step', 'env_info invalid on /rl/env_info'], bursts
+    assert learner_dropped - set(bursts) == {
+        f'{REPEATS} {kind} on /rl/step' for kind in ('layout.dim', 'reward not finite', 'obs not finite')
     }
     assert 'Traceback' not in env_log + learner_log
+
+
+def wait_for_lines(probe, node, lines: list[str], timeout: float = 10.0) -> None:
+    """Spin until every line is in the node's log; else fail naming the missing ones and the log's end."""
+    try:
+        probe.spin_until(lambda: all(line in node.output() for line in lines), timeout, 'the warnings')
+    except TimeoutError:
+        missing = [line for line in lines if line not in node.output()]
+        raise AssertionError(f'missing {missing} in:\n{node.output()[-3000:]}') from None
 
 
 def dropped(log: str) -> set[str]:
