@@ -178,10 +178,13 @@ class LearnerNode(Node):
         still held when more env nodes than ``MAX_HELD`` wait, or at the end, counts as out of range.
         """
         first_env = float(np.frombuffer(msg.data, dtype=np.float64, count=1)[0])
-        self.held.pop(first_env, None)
+        replaced = self.held.pop(first_env, None)
+        if replaced is None and not self.held:
+            self.get_logger().info(f'holding the newest step of env {first_env:.0f} (outside {self.session.envs}) '
+                                   'until its env_info arrives')
         self.held[first_env] = (msg, faults)
-        if len(self.held) > MAX_HELD:
-            _, (_, dropped) = self.held.popitem(last=False)
+        if replaced is not None or len(self.held) > MAX_HELD:
+            _, dropped = replaced or self.held.popitem(last=False)[1]
             self.drops.faults(STEP_TOPIC, dropped, 'dropped step rows')
 
     def answer_held(self) -> None:

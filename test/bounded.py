@@ -9,9 +9,12 @@ must not take the test process down with it when it does not. So the work runs i
     result = run_command([sys.executable, '-m', 'msg_bridge.bag_cli', 'info', str(path)], timeout=10.0)
     assert result.returncode == 2 and result.peak_mb < 300 and result.seconds < 10
 
-- ``peak_mb`` is the child's peak resident set size (``ru_maxrss``) in MiB, read with ``os.wait4`` on that
-  one child, so earlier children of the test process do not leak into it (``RUSAGE_CHILDREN`` would give the
-  maximum over every child ever waited for). It includes the child's own waited-for descendants.
+- ``peak_mb`` is the child's peak resident set size (``ru_maxrss``) in MiB. A process's ``ru_maxrss`` starts
+  from the memory of the process it was forked from (Linux keeps the old image's high-water mark across
+  ``exec``), so a child forked straight from a large test process would report that process's size. The
+  command therefore runs under a small launcher (``LAUNCHER``): a fresh interpreter that forks the command
+  from itself and reports the command's own ``ru_maxrss`` from ``os.wait4``. It includes the command's
+  waited-for descendants, never the test process or earlier children.
 - ``seconds`` is wall time from start to exit.
 - On timeout the child's whole process group (it runs in a new session) gets SIGKILL and ``returncode`` is
   ``None``; ``stdout``/``stderr`` hold what it wrote until then.
@@ -23,7 +26,6 @@ must not take the test process down with it when it does not. So the work runs i
 from __future__ import annotations
 
 import os
-import resource
 import signal
 import subprocess
 import sys
@@ -46,6 +48,28 @@ class Bounded(NamedTuple):
     """wall time from start to exit"""
 
 
+LAUNCHER = """
+import os, resource, signal, sys
+report, limit, argv = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3:]
+child = os.fork()
+if child == 0:
+    if limit:
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    try:
+        os.execvp(argv[0], argv)
+    finally:
+        os._exit(127)
+_, status, usage = os.wait4(child, 0)
+os.write(report, str(usage.ru_maxrss).encode())
+os.close(report)
+if os.WIFSIGNALED(status):
+    signal.signal(os.WTERMSIG(status), signal.SIG_DFL)
+    os.kill(os.getpid(), os.WTERMSIG(status))
+os._exit(os.waitstatus_to_exitcode(status))
+"""
+"""Forks the command from a small interpreter and writes its peak RSS (KiB) to the report pipe."""
+
+
 def run_command(argv: Sequence[str], timeout: float, *, env: Mapping[str, str] | None = None,
                 cwd: str | os.PathLike | None = None, stdin: str | None = None,
                 memory_limit_mb: int | None = None) -> Bounded:
@@ -60,13 +84,15 @@ def run_command(argv: Sequence[str], timeout: float, *, env: Mapping[str, str] |
     :param memory_limit_mb: RLIMIT_AS for the child, MiB (default: no limit)
     :return: returncode (None on timeout), stdout, stderr, peak_mb, seconds
     """
-    limit = None if memory_limit_mb is None else memory_limit_mb * 1024 * 1024
+    limit = 0 if memory_limit_mb is None else memory_limit_mb * 1024 * 1024
+    report_read, report_write = os.pipe()
     start = time.monotonic()
     child = subprocess.Popen(
-        list(argv), env=None if env is None else dict(env), cwd=cwd, start_new_session=True,
+        [sys.executable, '-S', '-c', LAUNCHER, str(report_write), str(limit), *argv],
+        env=None if env is None else dict(env), cwd=cwd, start_new_session=True, pass_fds=(report_write,),
         stdin=subprocess.PIPE if stdin is not None else subprocess.DEVNULL,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        preexec_fn=None if limit is None else lambda: resource.setrlimit(resource.RLIMIT_AS, (limit, limit)))
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    os.close(report_write)
     outputs = {'stdout': b'', 'stderr': b''}
     readers = [threading.Thread(target=_drain, args=(getattr(child, name), outputs, name), daemon=True)
                for name in outputs]
@@ -78,17 +104,18 @@ def run_command(argv: Sequence[str], timeout: float, *, env: Mapping[str, str] |
     timer = threading.Timer(timeout, _kill_group, args=(child.pid, killed))
     timer.start()
     try:
-        _, status, usage = os.wait4(child.pid, 0)
+        _, status, _ = os.wait4(child.pid, 0)
     finally:
         timer.cancel()
     seconds = time.monotonic() - start
+    with os.fdopen(report_read, 'rb') as report:
+        peak_kib = int(report.read() or 0)  # empty when the deadline killed the launcher too
     _kill_group(child.pid, None)  # what it left behind would hold the pipes open
     child.returncode = os.waitstatus_to_exitcode(status)
     for reader in readers:
         reader.join()
     returncode = None if killed.is_set() else child.returncode
-    return Bounded(returncode, _text(outputs['stdout']), _text(outputs['stderr']), usage.ru_maxrss / 1024.0,
-                   seconds)
+    return Bounded(returncode, _text(outputs['stdout']), _text(outputs['stderr']), peak_kib / 1024.0, seconds)
 
 
 def run_python(code: str, timeout: float, *, env: Mapping[str, str] | None = None,

@@ -123,14 +123,8 @@ def test_env_info_takes_options_as_deep_as_it_allows_and_writes_them_back():
     assert EnvInfo.from_json(info.to_json()) == info
 
 
-RECURSION_BUG = pytest.mark.xfail(strict=True, raises=RecursionError, reason=(
-    'contract bug: env_info._depth recurses two frames per level (itself and a generator), and the message '
-    'formats str(options), so options nested a few hundred deep (a text of 4 KB) raise RecursionError out of '
-    'from_json instead of InvalidMessage'))
 
-
-@pytest.mark.parametrize('depth', [MAX_OPTIONS_DEPTH + 1, 100, 200, pytest.param(500, marks=RECURSION_BUG),
-                                   pytest.param(800, marks=RECURSION_BUG), 5000])
+@pytest.mark.parametrize('depth', [MAX_OPTIONS_DEPTH + 1, 100, 200, 500, 800, 5000])
 def test_env_info_refuses_options_nested_deeper_than_it_allows(depth):
     text = nested(depth)
     assert len(text) < MAX_ENV_INFO_CHARS

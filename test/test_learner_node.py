@@ -65,6 +65,7 @@ def test_learner_drops_steps_of_another_env_and_answers_its_own(launch, probe):
     probe.node.create_subscription(Float64MultiArray, ACTION_TOPIC, lambda m: answers.append(decode_action(m)),
                                    stream_qos())
     probe.spin_until(lambda: steps.get_subscription_count() > 0, 20, 'the learner to subscribe')
+    learner.wait_for('on hallway x2', timeout=20)  # else the first message waits for env_info, the second replaces it
     wide = StepBatch(np.arange(2), np.zeros(2, np.int64), np.zeros(2, np.int64), np.zeros(2), np.zeros(2, bool),
                      np.zeros(2, bool), np.full((2, 1), np.nan), np.zeros((2, 4)))
     steps.publish(encode_step(wide))  # obs[4] against obs[1]

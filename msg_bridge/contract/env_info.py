@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import reprlib
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -75,8 +76,11 @@ class EnvInfo:
         if not isinstance(values['env'], str):
             raise InvalidMessage(f'{what}: env is {values["env"]!r}, expected a string', kind='env_info invalid')
         options = values.get('options', {})
-        if not isinstance(options, dict) or _depth(options) > MAX_OPTIONS_DEPTH:
-            raise InvalidMessage(f'{what}: options is {str(options)[:200]}, expected a mapping nested at most '
+        if not isinstance(options, dict):
+            raise InvalidMessage(f'{what}: options is {reprlib.repr(options)}, expected a mapping',
+                                 kind='env_info invalid')
+        if _nested_deeper(options, MAX_OPTIONS_DEPTH):
+            raise InvalidMessage(f'{what}: options nested deeper than expected: a mapping nested at most '
                                  f'{MAX_OPTIONS_DEPTH} deep', kind='env_info invalid')
         _integer(values['num_envs'], 'num_envs', what, 1, 1 << 24)
         _integer(values['observation_size'], 'observation_size', what, 0, MAX_VECTOR_SIZE)
@@ -100,13 +104,13 @@ class EnvInfo:
         return cls.from_dict(values, what)
 
 
-def _depth(value: object) -> int:
-    """How deeply JSON containers nest in ``value`` (0 for a scalar)."""
-    if isinstance(value, dict):
-        value = list(value.values())
-    if isinstance(value, list):
-        return 1 + max((_depth(item) for item in value[:1000]), default=0) if len(value) <= 1000 else 1 << 30
-    return 0
+def _nested_deeper(value: object, limit: int) -> bool:
+    """Whether JSON containers nest more than ``limit`` deep in ``value`` (``{}`` is 1 deep), without recursion."""
+    level = [value]
+    for _ in range(limit):
+        level = [item for container in level if isinstance(container, (dict, list))
+                 for item in (container.values() if isinstance(container, dict) else container)]
+    return any(isinstance(item, (dict, list)) for item in level)
 
 
 class EnvRanges:

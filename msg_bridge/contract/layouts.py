@@ -35,7 +35,7 @@ REQUEST_ROW_LABEL = 'request'
 TRANSITION_ROW_LABEL = 'transition'
 MAX_VECTOR_SIZE = 1 << 20
 """Widest action or observation vector a label may announce."""
-_VECTOR = re.compile(r'^(\w+)\[(\d{1,8})\]$')
+_VECTOR = re.compile(r'([a-z_]+)\[([0-9]{1,8})\]')
 
 
 def step_columns_label(action_size: int, observation_size: int) -> str:
@@ -64,7 +64,7 @@ def parse_columns_label(label: str, scalars: tuple[str, ...], vectors: tuple[str
                              kind='layout')
     sizes = []
     for part, name in zip(parts[len(scalars):], vectors):
-        match = _VECTOR.match(part)
+        match = _VECTOR.fullmatch(part)
         if match is None or match.group(1) != name or int(match.group(2)) > MAX_VECTOR_SIZE:
             raise InvalidMessage(f'{what}: layout.dim[1].label column {part[:100]!r}, expected {name}[n] '
                                  f'with n <= {MAX_VECTOR_SIZE}', kind='layout')
