@@ -139,7 +139,8 @@ def reported_drops(log: str, prefix: str = 'dropped: ') -> Counter[tuple[str, st
 
 
 def check_stopped_cleanly(node, expected: Counter, extra_kinds: set[str] = frozenset(),
-                          lenient_topics: set[str] = frozenset(), prefix: str = 'dropped: ') -> Counter:
+                          lenient_topics: set[str] = frozenset(), lossy_topics: set[str] = frozenset(),
+                          prefix: str = 'dropped: ') -> Counter:
     """SIGINT: exit 0, no traceback, and drops reported by kind as the contract predicts, one warning each.
 
     The env description is latched at depth 1, so a node may never see some of a burst of them: on
@@ -147,6 +148,8 @@ def check_stopped_cleanly(node, expected: Counter, extra_kinds: set[str] = froze
 
     :param extra_kinds: kinds the node may count beyond the contract's (stale, duplicate, over the rate).
     :param lenient_topics: topics whose predicted kinds must appear, at any count.
+    :param lossy_topics: topics a busy node may lose messages of (a reliable reader at KEEP_LAST depth drops
+        the oldest when it falls behind): each kind counted at most as often as it was sent.
     :param prefix: what starts the node's summary of what it dropped.
     """
     assert node.process.poll() is None, f'{node.command[0]} died:\n{node.output()[-3000:]}'
@@ -156,14 +159,14 @@ def check_stopped_cleanly(node, expected: Counter, extra_kinds: set[str] = froze
     assert 'Traceback' not in log, log[-5000:]
     reported = reported_drops(log, prefix)
     for key, count in expected.items():
-        if key[0] == ENV_INFO_TOPIC:
+        if key[0] == ENV_INFO_TOPIC or key[0] in lossy_topics:
             assert reported[key] <= count, (key, count, reported)
         elif key[0] in lenient_topics:
             assert reported[key] > 0, (key, reported, log[-3000:])
         else:
             assert reported[key] == count, (key, count, reported, log[-3000:])
     unexplained = {key for key in reported if key not in expected and key[1] not in extra_kinds
-                   and key[0] not in lenient_topics}
+                   and key[0] not in lenient_topics | lossy_topics}
     assert not unexplained, (unexplained, reported)
     assert log.count('(counting from now on)') == len(reported), log[-5000:]
     return reported

@@ -358,7 +358,7 @@ def test_training_under_hostile_traffic_on_every_topic_still_reaches_95_percent(
                                         if key[0] == ACTION_TOPIC}), extra_kinds={'stale', 'duplicate'})
     check_stopped_cleanly(replay, Counter({key: count for key, count in traffic.expected.items()
                                            if key[0] in (STEP_TOPIC, REPLAY_REQUEST_TOPIC, ENV_INFO_TOPIC)}),
-                          extra_kinds=REPLAY_EXTRA_KINDS, lenient_topics={STEP_TOPIC})
+                          extra_kinds=REPLAY_EXTRA_KINDS, lossy_topics={STEP_TOPIC})
     arrays, _ = load_arrays(tmp_path / 'policy')
     learned, optimal = frozen_lake_values(arrays['q_values'])
     assert learned >= 0.95 * optimal, (learned, optimal)
