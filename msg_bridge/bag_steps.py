@@ -30,8 +30,14 @@ from msg_bridge.bag_reader import Reader, _channel_ids, _chunk_offsets, _message
 from msg_bridge.bag_schema import decode_string
 from msg_bridge.contract import (
     ACTION,
+    ENV_INDEX,
+    EPISODE,
+    REWARD,
     ROW_LABEL,
+    STEP,
     STEP_COLUMNS,
+    TERMINATED,
+    TRUNCATED,
     EnvInfo,
     EnvRanges,
     RowFaults,
@@ -100,27 +106,27 @@ class StepArrays:
 
     @property
     def env_index(self) -> np.ndarray:
-        return self.rows[:, 0].astype(np.int64)
+        return self.rows[:, ENV_INDEX].astype(np.int64)
 
     @property
     def episode(self) -> np.ndarray:
-        return self.rows[:, 1].astype(np.int64)
+        return self.rows[:, EPISODE].astype(np.int64)
 
     @property
     def step(self) -> np.ndarray:
-        return self.rows[:, 2].astype(np.int64)
+        return self.rows[:, STEP].astype(np.int64)
 
     @property
     def reward(self) -> np.ndarray:
-        return self.rows[:, 3]
+        return self.rows[:, REWARD]
 
     @property
     def terminated(self) -> np.ndarray:
-        return self.rows[:, 4] == 1.0
+        return self.rows[:, TERMINATED] == 1.0
 
     @property
     def truncated(self) -> np.ndarray:
-        return self.rows[:, 5] == 1.0
+        return self.rows[:, TRUNCATED] == 1.0
 
     @property
     def action(self) -> np.ndarray:

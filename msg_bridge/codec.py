@@ -23,11 +23,14 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from msg_bridge.contract import (
     ACTION_COLUMNS,
     BATCH_REQUEST_COLUMNS,
+    ENV_INDEX,
+    EPISODE,
     GROUND_TRUTH_COLUMNS,
     MAX_EXACT_ID,
     REPLAY_BATCH_COLUMNS,
     REQUEST_ROW_LABEL,
     ROW_LABEL,
+    STEP,
     STEP_COLUMNS,
     TRANSITION_ROW_LABEL,
     ActionBatch,
@@ -283,6 +286,9 @@ def encode_replay_batch(batch: ReplayBatch) -> Float64MultiArray:
     return _message(rows, replay_batch_columns_label(action_size, observation_size), TRANSITION_ROW_LABEL)
 
 
+_REPLAY = {name: index for index, name in enumerate(REPLAY_BATCH_COLUMNS)}
+
+
 def decode_replay_batch(msg: Float64MultiArray, info: EnvInfo | None = None) -> ReplayBatch:
     """Parse and validate a replay batch reply; with ``info``, every transition must fit the env.
 
@@ -297,24 +303,24 @@ def decode_replay_batch(msg: Float64MultiArray, info: EnvInfo | None = None) -> 
     check_layout(action_size, obs_size, info, what)
     if not len(rows):
         raise InvalidMessage(f'{what}: has no rows, expected at least one (an empty store does not answer)')
-    client, request = _ids(rows, 0, 'client', what), _ids(rows, 1, 'request', what)
+    column = _REPLAY.__getitem__
+    client, request = _ids(rows, column('client'), 'client', what), _ids(rows, column('request'), 'request', what)
     if (client != client[0]).any() or (request != request[0]).any():
         raise InvalidMessage(f'{what}: rows answer different (client, request) pairs')
-    slot = _ids(rows, 2, 'slot', what)
-    weight = rows[:, 3]
+    slot = _ids(rows, column('slot'), 'slot', what)
+    weight = rows[:, column('weight')]
     _check_finite(weight, 'weight', what)
     start = len(REPLAY_BATCH_COLUMNS)
-    values = rows[:, 6:]
-    _check_finite(values, 'reward, action, obs and next_obs', what)
+    _check_finite(rows[:, column('reward'):], 'reward, action, obs and next_obs', what)
     transitions = Transitions(
         observation=rows[:, start + action_size:start + action_size + obs_size],
         action=rows[:, start:start + action_size],
-        reward=rows[:, 6],
+        reward=rows[:, column('reward')],
         next_observation=rows[:, start + action_size + obs_size:],
-        terminated=_flags(rows, 7, 'terminated', what),
-        truncated=_flags(rows, 8, 'truncated', what),
-        env_index=_ids(rows, 4, 'env_index', what),
-        episode=_ids(rows, 5, 'episode', what),
+        terminated=_flags(rows, column('terminated'), 'terminated', what),
+        truncated=_flags(rows, column('truncated'), 'truncated', what),
+        env_index=_ids(rows, column('env_index'), 'env_index', what),
+        episode=_ids(rows, column('episode'), 'episode', what),
     )
     transition_faults(transitions, info, what).raise_first()
     return ReplayBatch(int(client[0]), int(request[0]), transitions, slot, weight)
@@ -335,9 +341,9 @@ def decode_ground_truth(msg: Float64MultiArray, *, num_envs: int | None = None) 
     """
     what = 'ground truth message'
     rows, _ = _rows(msg, GROUND_TRUTH_COLUMNS, (), what)
-    regret = rows[:, 3]
+    regret = rows[:, GROUND_TRUTH_COLUMNS.index('regret')]
     _check_finite(regret, 'regret', what)
     return GroundTruthBatch(
-        _ids(rows, 0, 'env_index', what, num_envs), _ids(rows, 1, 'episode', what), _ids(rows, 2, 'step', what),
-        regret.copy(),
+        _ids(rows, ENV_INDEX, 'env_index', what, num_envs), _ids(rows, EPISODE, 'episode', what),
+        _ids(rows, STEP, 'step', what), regret.copy(),
     )
