@@ -9,17 +9,16 @@ Mounting needs root (or CAP_SYS_ADMIN); without it these tests skip and say so.
 from __future__ import annotations
 
 import errno
-import os
 import re
 import subprocess
 import sys
 import textwrap
 import warnings
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
+from disks import fill, tmpfs
 from launch import executable, wait_until
 from rosbags.rosbag2 import Reader as RosbagsReader
 
@@ -35,21 +34,6 @@ STEP_TYPE = 'std_msgs/msg/Float64MultiArray'
 SHIPPED = Path(__file__).resolve().parent.parent / 'bags'
 
 
-@contextmanager
-def tmpfs(path: Path, size: str = '1m', read_only: bool = False):
-    """A tmpfs of ``size`` mounted at ``path`` for the test, unmounted after it."""
-    path.mkdir(parents=True, exist_ok=True)
-    options = f'size={size}' + (',ro' if read_only else '')
-    mounted = subprocess.run(['mount', '-t', 'tmpfs', '-o', options, 'tmpfs', str(path)],
-                             capture_output=True, text=True)
-    if mounted.returncode != 0:
-        pytest.skip(f'cannot mount a tmpfs at {path} ({mounted.stderr.strip()}): these tests need root')
-    try:
-        yield path
-    finally:
-        subprocess.run(['umount', '-l', str(path)], check=False)
-
-
 @pytest.fixture
 def small_disk(tmp_path):
     with tmpfs(tmp_path / 'disk', '1m') as path:
@@ -60,20 +44,6 @@ def small_disk(tmp_path):
 def read_only(tmp_path):
     with tmpfs(tmp_path / 'ro', '1m', read_only=True) as path:
         yield path
-
-
-def fill(disk: Path, leave: int = 0) -> Path:
-    """Fill ``disk`` with a filler file, then give back ``leave`` bytes; delete the file to free the disk."""
-    filler = disk / 'filler'
-    with open(filler, 'wb', buffering=0) as stream:
-        try:
-            while True:
-                stream.write(bytes(1 << 16))
-        except OSError as error:
-            assert error.errno == errno.ENOSPC
-    if leave:
-        os.truncate(filler, max(filler.stat().st_size - leave, 0))
-    return filler
 
 
 def bag_counts(path: Path) -> tuple[int, int, int, list[bytes]]:

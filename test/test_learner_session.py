@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import subprocess
-import uuid
-
 import numpy as np
 import pytest
+from disks import fill, tmpfs
 
 from msg_bridge.contract import MAX_EXACT_ID, EnvInfo, split_step_rows
 from msg_bridge.transitions import TransitionBuilder
@@ -112,24 +110,9 @@ def test_session_stops_at_max_steps_and_saves(tmp_path):
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A real 256 KiB tmpfs, so a save meets ENOSPC from the kernel."""
-    mount = tmp_path / f'disk-{uuid.uuid4().hex[:6]}'
-    mount.mkdir()
-    result = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=256k', 'tmpfs', str(mount)], capture_output=True)
-    if result.returncode != 0:
-        pytest.skip(f'cannot mount a tmpfs here: {result.stderr.decode().strip()}')
-    yield mount
-    subprocess.run(['umount', '-l', str(mount)], check=False)
-
-
-def fill(directory) -> None:
-    """Write a filler file until the disk is full."""
-    with open(directory / 'filler', 'wb', buffering=0) as stream:
-        try:
-            while True:
-                stream.write(b'\0' * 4096)
-        except OSError:
-            pass
+    """A real 256 KiB tmpfs, so a write meets ENOSPC from the kernel."""
+    with tmpfs(tmp_path / 'disk', '256k') as path:
+        yield path
 
 
 def test_session_checkpoint_on_a_full_disk_keeps_training_and_retries(small_disk):

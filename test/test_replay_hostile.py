@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
 import time
-import uuid
 
 import numpy as np
 import pytest
+from disks import fill, tmpfs
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from test_closed_loop import GAMMA, TRAINED, exact_values
@@ -283,23 +282,9 @@ def test_replay_node_refuses_an_unwritable_persist_path_in_one_line(launch, tmp_
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A real 512 KiB tmpfs, so a persist meets ENOSPC from the kernel."""
-    mount = tmp_path / f'disk-{uuid.uuid4().hex[:6]}'
-    mount.mkdir()
-    result = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=512k', 'tmpfs', str(mount)], capture_output=True)
-    if result.returncode != 0:
-        pytest.skip(f'cannot mount a tmpfs here: {result.stderr.decode().strip()}')
-    yield mount
-    subprocess.run(['umount', '-l', str(mount)], check=False)
-
-
-def fill(directory) -> None:
-    with open(directory / 'filler', 'wb', buffering=0) as stream:
-        try:
-            while True:
-                stream.write(b'\0' * 4096)
-        except OSError:
-            pass
+    """A real 512 KiB tmpfs, so a write meets ENOSPC from the kernel."""
+    with tmpfs(tmp_path / 'disk', '512k') as path:
+        yield path
 
 
 PERSISTED = r'persisted (\d+) transitions \(adds=(\d+)\)'
