@@ -6,14 +6,11 @@ within a chunk share their layout header, so it is parsed once and the
 float64 data of all of them is gathered at once. ``transitions`` turns a bag
 into the data set fitted-Q and the replay buffer use.
 
-A bag holds whatever was published, so a reader must not refuse a whole
-recording for one junk message (DESIGN rule 9): every row is checked against
-the contract (``msg_bridge.contract.step_faults``) and, when the bag recorded
-it, the env description on ``rl/env_info``, so out-of-space observations and
-actions are caught too. Invalid rows, messages whose layout does not parse
-and messages whose columns differ from the env's are left out, counted by
-kind in ``StepArrays.skipped`` and warned about once per kind (``BagWarning``);
-``strict=True`` raises the first instead. No ROS import.
+A bag holds whatever was published, so one junk message must not cost the
+whole recording (DESIGN rule 9): rows are checked against the contract and the
+recorded env description; invalid rows and unreadable or foreign messages are
+left out, counted by kind in ``StepArrays.skipped`` and warned about once per
+kind (``BagWarning``); ``strict=True`` raises the first instead. No ROS import.
 """
 
 from __future__ import annotations
