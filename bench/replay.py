@@ -123,7 +123,7 @@ def over_ros(stored: int, seconds: float, logs: Path) -> dict:
 
     from msg_bridge.codec import EnvInfo, encode_env_info
     from msg_bridge.topics import ENV_INFO_TOPIC, latched_qos
-    from rl_agent.replay_node import ReplayClient
+    from rl_agent.replay_client import ReplayClient
 
     path = logs / 'bench_replay.npz'
     store = ReplayStore(stored, OBSERVATION_SIZE, ACTION_SIZE)

@@ -44,7 +44,7 @@ from msg_bridge.topics import (
 from rl_agent.algorithms import ALGORITHMS, algorithm_entry
 from rl_agent.learner_session import LearnerSession, SessionPlan
 from rl_agent.policy_file import load_arrays
-from rl_agent.replay_node import ReplayClient, max_batch_size
+from rl_agent.replay_client import ReplayClient, max_batch_size
 
 __all__ = ['LearnerConfig', 'LearnerNode', 'main']
 

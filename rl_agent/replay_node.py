@@ -28,15 +28,13 @@ failing disk while persisting is one error line: the node keeps serving,
 retries at the next persist, and the file written before stays whole.
 ``~/stats`` (std_srvs/Trigger) answers the counters as JSON.
 
-``ReplayClient`` is the learner's side of the same two topics.
+``rl_agent.replay_client.ReplayClient`` is the learner's side of the same two topics.
 """
 
 from __future__ import annotations
 
 import json
-import random
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 from rclpy.node import Node
@@ -44,18 +42,15 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from msg_bridge.codec import (
-    BatchRequest,
     EnvInfo,
     ReplayBatch,
     accept_steps,
     decode_batch_request,
     decode_env_info,
-    decode_replay_batch,
-    encode_batch_request,
     encode_replay_batch,
 )
 from msg_bridge.config import option, validate
-from msg_bridge.contract import REPLAY_BATCH_COLUMNS, EnvRanges
+from msg_bridge.contract import EnvRanges
 from msg_bridge.drops import DropCounter
 from msg_bridge.errors import InvalidMessage, PolicyFileError
 from msg_bridge.node_main import run_node
@@ -70,26 +65,16 @@ from msg_bridge.topics import (
     latched_qos,
     stream_qos,
 )
-from msg_bridge.transitions import TransitionBuilder, Transitions
+from msg_bridge.transitions import TransitionBuilder
+from rl_agent.replay_client import MAX_BATCH_SIZE, max_batch_size
 from rl_agent.replay_file import read_replay
 from rl_agent.replay_store import ReplayStore, record_layout
 from rl_agent.request_limiter import RequestLimiter
 
-__all__ = ['ReplayConfig', 'ReplayNode', 'ReplayClient', 'MAX_BATCH_SIZE', 'MAX_BATCH_BYTES', 'max_batch_size',
-           'main']
+__all__ = ['ReplayConfig', 'ReplayNode', 'main']
 
-MAX_BATCH_SIZE = 65_536
-MAX_BATCH_BYTES = 4 << 20
-"""Largest reply: a request for more rows than fit (for the env's widths) is refused. The batch publisher
-keeps up to ``qos_depth`` replies for a slow subscriber, so this bounds that history too (400 MB at 100)."""
 MAX_STORE_BYTES = 8 << 30
 """Largest store: an env whose widths would make ``capacity`` slots larger is not stored from (one warning)."""
-
-
-def max_batch_size(info: EnvInfo) -> int:
-    """The most rows a request may ask for with this env's widths: ``MAX_BATCH_SIZE`` within ``MAX_BATCH_BYTES``."""
-    row_bytes = 8 * (len(REPLAY_BATCH_COLUMNS) + info.action_size + 2 * info.observation_size)
-    return max(1, min(MAX_BATCH_SIZE, MAX_BATCH_BYTES // row_bytes))
 
 
 @dataclass
@@ -279,71 +264,6 @@ class ReplayNode(Node):
         self.save()
         self.get_logger().info(f'stopping: {self.describe()}, requests={self.requests}, '
                                f'dropped: {self.drops.summary()}')
-
-
-class ReplayClient:
-    """A learner's requests for mini-batches, and the replies handed to ``on_batch``.
-
-    A request is answered at most once; one not answered within ``timeout``
-    seconds (an empty store answers nothing) stops counting, and at most
-    ``max_pending`` wait at a time, so a slow replay node is never flooded.
-    Every reply is checked against the env (``decode_replay_batch(msg, info)``)
-    before ``on_batch`` sees it: a batch with a broken layout, other widths or
-    a row outside the env's spaces is dropped and counted, never learned from.
-    Until ``info`` is known nothing is handed on: pass it here, or set the
-    ``info`` attribute once the env is announced (the learner does).
-
-    :param node: the node that owns the publisher and subscription.
-    :param on_batch: called with the transitions of each reply to this client.
-    :param info: the env the transitions must fit.
-    :param drops: where dropped replies are counted (the learner's own, so its summary has them).
-    """
-
-    def __init__(self, node: Node, on_batch: Callable[[Transitions], None], *, batch_size: int,
-                 max_pending: int = 16, timeout: float = 1.0, qos_depth: int = 100, info: EnvInfo | None = None,
-                 drops: DropCounter | None = None) -> None:
-        self.on_batch = on_batch
-        self.batch_size = batch_size
-        self.max_pending = max_pending
-        self.timeout = timeout
-        self.info = info
-        self.drops = drops if drops is not None else DropCounter(node.get_logger().warning)
-        self.client = random.SystemRandom().randrange(2**52)  # tells our replies from other learners'
-        self.count = 0
-        self.received = 0
-        self.pending: dict[int, float] = {}
-        self.publisher = node.create_publisher(Float64MultiArray, REPLAY_REQUEST_TOPIC, stream_qos(qos_depth))
-        self.subscription = node.create_subscription(
-            Float64MultiArray, REPLAY_BATCH_TOPIC, self.on_reply, stream_qos(qos_depth)
-        )
-
-    @property
-    def connected(self) -> bool:
-        """Whether a replay node listens to the requests and answers on the batch topic."""
-        return self.publisher.get_subscription_count() > 0 and self.subscription.get_publisher_count() > 0
-
-    def request(self, count: int) -> None:
-        """Ask for up to ``count`` more mini-batches."""
-        now = time.monotonic()
-        self.pending = {key: sent for key, sent in self.pending.items() if now - sent < self.timeout}
-        for _ in range(min(count, self.max_pending - len(self.pending))):
-            self.count += 1
-            self.pending[self.count] = now
-            self.publisher.publish(encode_batch_request(BatchRequest(self.client, self.count, self.batch_size)))
-
-    def on_reply(self, msg: Float64MultiArray) -> None:
-        if self.info is None:
-            self.drops.drop(REPLAY_BATCH_TOPIC, 'before env_info', 'dropped a replay batch: the env is not known yet')
-            return
-        try:
-            batch = decode_replay_batch(msg, self.info)
-        except InvalidMessage as error:
-            self.drops.drop(REPLAY_BATCH_TOPIC, error.kind, f'dropped a replay batch: {error}')
-            return
-        if batch.client != self.client or self.pending.pop(batch.request, None) is None:
-            return
-        self.received += 1
-        self.on_batch(batch.transitions)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -87,7 +87,7 @@ from msg_bridge.topics import (
     STEP_TOPIC,
 )
 from rl_agent.policy_file import load_arrays
-from rl_agent.replay_node import max_batch_size
+from rl_agent.replay_client import max_batch_size
 
 
 def test_env_sim_takes_hostile_actions_and_still_steps(launch, probe):

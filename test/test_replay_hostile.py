@@ -41,7 +41,7 @@ from msg_bridge.topics import (
     stream_qos,
 )
 from rl_agent.policy_file import load_arrays
-from rl_agent.replay_node import MAX_BATCH_BYTES, MAX_BATCH_SIZE, ReplayClient, max_batch_size
+from rl_agent.replay_client import MAX_BATCH_BYTES, MAX_BATCH_SIZE, ReplayClient, max_batch_size
 from rl_agent.replay_store import ReplayStore
 from rl_agent.request_limiter import OVER_RATE, TOO_MANY_CLIENTS, RequestLimiter
 

@@ -20,7 +20,7 @@ from msg_bridge.transitions import TransitionBuilder
 from rl_agent.algorithms.planning import greedy
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
 from rl_agent.policy_file import load_arrays
-from rl_agent.replay_node import ReplayClient
+from rl_agent.replay_client import ReplayClient
 from rl_agent.replay_store import ReplayStore
 from rl_env_sim.envs import make_env
 from rl_env_sim.envs.hallway import RIGHT
