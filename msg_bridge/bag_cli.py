@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from msg_bridge.bag import STEP_TOPIC, Reader, read_steps
+from msg_bridge.config import parameter_arguments
 from msg_bridge.errors import BagError, RlError
 from msg_bridge.outputs import check_writable
 
@@ -86,16 +87,6 @@ def format_info(path: str | Path) -> str:
     return '\n'.join(lines)
 
 
-def _parameters(values: dict) -> list[str]:
-    arguments = ['--ros-args']
-    for key, value in values.items():
-        if value is None:
-            continue
-        text = str(value).lower() if isinstance(value, bool) else str(value)
-        arguments += ['-p', f'{key}:={text}']
-    return arguments
-
-
 def _record(options: argparse.Namespace, extra: list[str]) -> int:
     from msg_bridge.recorder_node import main as recorder
 
@@ -104,7 +95,7 @@ def _record(options: argparse.Namespace, extra: list[str]) -> int:
         'regex': options.regex, 'compression': options.compression, 'max_bag_size': options.max_bag_size,
         'max_bag_duration': options.max_bag_duration, 'start_paused': options.start_paused or None,
     }
-    return recorder([sys.argv[0], *_parameters(values), *extra[1:]])
+    return recorder([sys.argv[0], '--ros-args', *parameter_arguments(values), *extra[1:]])
 
 
 def _play(options: argparse.Namespace, extra: list[str]) -> int:
@@ -118,7 +109,7 @@ def _play(options: argparse.Namespace, extra: list[str]) -> int:
         'start_paused': options.start_paused or None, 'clock': options.clock,
         'wait_for_subscribers': options.wait_for_subscribers,
     }
-    return player([sys.argv[0], *_parameters(values), *extra[1:]])
+    return player([sys.argv[0], '--ros-args', *parameter_arguments(values), *extra[1:]])
 
 
 def _to_npz(options: argparse.Namespace) -> int:

@@ -18,7 +18,7 @@ import numpy as np
 
 from msg_bridge.errors import ConfigError
 
-__all__ = ['option', 'validate', 'describe', 'generator']
+__all__ = ['option', 'validate', 'describe', 'generator', 'parameter_arguments']
 
 
 def option(
@@ -90,3 +90,18 @@ def generator(seed: int, stream: str) -> np.random.Generator:
     bandit drew. Mixing in the component's name keeps them independent.
     """
     return np.random.default_rng([seed, zlib.crc32(stream.encode())])
+
+
+def parameter_arguments(values: dict[str, Any]) -> list[str]:
+    """``values`` as ROS ``-p name:=value`` arguments (booleans in ROS spelling); a None value is left out.
+
+    The one place a command line for a node is written: the process launcher,
+    the ``bag`` command and the tests all build their ``--ros-args`` with it.
+    """
+    arguments: list[str] = []
+    for key, value in values.items():
+        if value is None:
+            continue
+        text = str(value).lower() if isinstance(value, bool) else str(value)
+        arguments += ['-p', f'{key}:={text}']
+    return arguments

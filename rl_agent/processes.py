@@ -21,6 +21,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from msg_bridge.config import parameter_arguments
+
 __all__ = ['NodeProcess', 'wait_until', 'executable', 'local_ros_environment']
 
 
@@ -71,10 +73,7 @@ class NodeProcess:
     @classmethod
     def node(cls, name: str, parameters: dict, environment: dict[str, str], log_dir: Path,
              extra: list[str] | None = None) -> NodeProcess:
-        arguments = [executable(name), *(extra or []), '--ros-args']
-        for key, value in parameters.items():
-            text = str(value).lower() if isinstance(value, bool) else str(value)
-            arguments += ['-p', f'{key}:={text}']
+        arguments = [executable(name), *(extra or []), '--ros-args', *parameter_arguments(parameters)]
         log_path = log_dir / f'{name}.log'
         for number in itertools.count(2):
             if not log_path.exists():

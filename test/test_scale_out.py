@@ -13,6 +13,7 @@ import pytest
 from netns import TestNetwork
 
 from msg_bridge.bag import read_steps
+from msg_bridge.config import parameter_arguments
 from rl_agent.algorithms.planning import greedy
 from rl_agent.policy_file import load_arrays
 from rl_agent.processes import NodeProcess, executable
@@ -34,9 +35,7 @@ def dds_environment(ros_env: dict[str, str], hosts) -> dict[str, str]:
 
 
 def node_on(host, name: str, parameters: dict, environment, log_dir) -> NodeProcess:
-    arguments = [executable(name), '--ros-args']
-    for key, value in parameters.items():
-        arguments += ['-p', f'{key}:={value}']
+    arguments = [executable(name), '--ros-args', *parameter_arguments(parameters)]
     return NodeProcess(host.command(arguments), environment, log_dir / f'{name}_{host.namespace}.log')
 
 
