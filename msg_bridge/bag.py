@@ -11,7 +11,8 @@ This module is the face of the bag modules, so users import one name:
 ``bag_writer.Writer`` writes; ``bag_reader.Reader`` reads any rosbag2 MCAP bag
 (Humble's metadata version 5 to Jazzy's 9, or a bare ``.mcap``) in log-time
 order, bounded against corrupt and hostile files (``bag_mcap``,
-``bag_metadata``); ``bag_steps.read_steps`` decodes the step topic in bulk
+``bag_metadata``); ``Reader.records`` yields a chunk's messages as arrays
+(``bag_records.Records``) for bulk decoders; ``bag_steps.read_steps`` decodes the step topic in bulk
 with numpy and leaves out invalid rows, and ``transitions`` turns a bag into
 the offline data set fitted-Q and the replay buffer use. No ROS import: data
 goes in and out as CDR bytes.
@@ -27,6 +28,7 @@ from msg_bridge.bag_reader import (  # the private helpers: msg_bridge.dataset_s
     _chunk_offsets,  # noqa: F401
     _message_fields,  # noqa: F401
 )
+from msg_bridge.bag_records import Records, gather
 from msg_bridge.bag_steps import (
     ENV_INFO_TOPIC,
     STEP_TOPIC,
@@ -44,6 +46,8 @@ __all__ = [
     'BagMessage',
     'Writer',
     'Reader',
+    'Records',
+    'gather',
     'StepArrays',
     'Skipped',
     'read_steps',

@@ -41,9 +41,10 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Metadata, Schema
 
+from msg_bridge.bag_records import gather
 from msg_bridge.errors import BagError
 
-__all__ = ['BagWarning', 'MAGIC', 'ChunkRef', 'McapFile', 'gather', 'MESSAGE_HEADER']
+__all__ = ['BagWarning', 'MAGIC', 'ChunkRef', 'McapFile', 'MESSAGE_HEADER']
 
 MAGIC = b'\x89MCAP0\r\n'
 RECORD = struct.Struct('<BQ')
@@ -74,25 +75,6 @@ def chunk_limit(compression: str, data_length: int) -> int:
     if not compression:
         return data_length
     return min(MAX_CHUNK_BYTES, max(RATIO_FLOOR, MAX_COMPRESSION_RATIO * data_length))
-
-
-def gather(buffer: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
-    """The ``width`` bytes at each start offset, as an (N, width) uint8 array (read-only).
-
-    Records of one size written back to back (the usual chunk of step messages)
-    are evenly spaced: then this is a strided view, no copy.
-    """
-    count = len(starts)
-    if width == 0 or not count:
-        return np.empty((count, width), dtype=np.uint8)
-    if count > 1:
-        spacing = int(starts[1] - starts[0])
-        even = spacing > 0 and int(starts[-1] - starts[0]) == spacing * (count - 1)
-        if even and bool(np.all(np.diff(starts) == spacing)) and int(starts[-1]) + width <= len(buffer):
-            return np.lib.stride_tricks.as_strided(
-                buffer[int(starts[0]):], shape=(count, width), strides=(spacing, 1), writeable=False
-            )
-    return buffer[starts[:, None] + np.arange(width)]
 
 
 @dataclass

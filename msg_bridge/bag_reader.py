@@ -7,7 +7,7 @@ metadata.yaml) is read to its last complete chunk with a ``BagWarning``; so is
 a bag with corrupt chunks or records (``msg_bridge.bag_mcap`` checks every
 size and offset before using it, and counts what it skips). No ROS import:
 data comes out as CDR bytes; ``msg_bridge.bag_steps`` decodes the step topic
-in bulk.
+in bulk through ``records`` (``msg_bridge.bag_records``).
 """
 
 from __future__ import annotations
@@ -21,10 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from mcap.records import Schema
 
 from msg_bridge import bag_metadata
-from msg_bridge.bag_mcap import MESSAGE_HEADER, BagWarning, ChunkRef, McapFile, gather
+from msg_bridge.bag_mcap import MESSAGE_HEADER, BagWarning, ChunkRef, McapFile
 from msg_bridge.bag_metadata import METADATA_FILE, BagMetadata, FileInfo, TopicInfo
+from msg_bridge.bag_records import Records, gather
 from msg_bridge.errors import BagError
 
 __all__ = ['BagWarning', 'BagMessage', 'Reader']
@@ -156,6 +158,38 @@ class Reader:
                 chosen.append(chunk)
         return sorted(chosen, key=lambda c: c.start_time)
 
+    def records(self, topics: Iterable[str] | None = None, start: int | None = None,
+                end: int | None = None) -> Iterator[Records]:
+        """The messages on ``topics`` (all if None) in [start, end) ns, as arrays over each decompressed chunk.
+
+        The public face of the bulk path (``read_steps``, the dataset spec): one ``Records`` per chunk that
+        holds a wanted message, in chunk start-time order, then one per file for messages outside chunks.
+        Within one, messages are in record order; sort by ``log_time`` (stably) for log-time order. A corrupt
+        chunk is left out with a ``BagWarning`` and counted in ``skipped``.
+        """
+        self._check_open()
+        wanted = set(topics) if topics is not None else None
+        for chunk in self._chunks(wanted, start, end):
+            records = chunk.load()
+            if records is not None:
+                found = _records(chunk.file, records, _chunk_offsets(chunk, records, _channel_ids(chunk.file, wanted)),
+                                 wanted, start, end)
+                if len(found):
+                    yield found
+        for file in self.files:
+            found = _records(file, file.buffer, np.array(file.loose, dtype=np.int64), wanted, start, end)
+            if len(found):
+                yield found
+
+    def schema(self, topic: str) -> Schema | None:
+        """The schema a topic's messages were recorded with (the first file's), or None when it has none."""
+        self._check_open()
+        for file in self.files:
+            for channel in file.channels.values():
+                if channel.topic == topic:
+                    return file.schemas.get(channel.schema_id)
+        return None
+
     def messages(self, topics: Iterable[str] | None = None, start: int | None = None,
                  end: int | None = None) -> Iterator[BagMessage]:
         """Messages in log-time order across files, on ``topics`` (all if None), in [start, end) ns."""
@@ -183,14 +217,10 @@ class Reader:
 
         factory = DecoderFactory()
         decoders = {}
-        schemas = {}
-        for file in self.files:
-            for channel in file.channels.values():
-                schemas.setdefault(channel.topic, file.schemas.get(channel.schema_id))
         for message in self.messages(topics, start, end):
             decoder = decoders.get(message.topic)
             if decoder is None:
-                decoder = decoders[message.topic] = _decoder(factory, schemas.get(message.topic), message.topic,
+                decoder = decoders[message.topic] = _decoder(factory, self.schema(message.topic), message.topic,
                                                              self.path)
             try:
                 value = decoder(message.data)
@@ -245,29 +275,37 @@ def _message_fields(records: np.ndarray, offsets: np.ndarray):
     return channel, sequence, log_time, publish_time, offsets + MESSAGE_HEADER, length - (MESSAGE_HEADER - 9)
 
 
+def _records(file: McapFile, buffer: np.ndarray, offsets: np.ndarray, topics: set[str] | None,
+             start: int | None, end: int | None) -> Records:
+    """The Message records at ``offsets`` (checked ones) of ``buffer``, on ``topics``, in [start, end)."""
+    found = Records(file.path, buffer, {cid: entry.topic for cid, entry in file.channels.items()},
+                    *_message_fields(buffer, offsets))
+    keep = np.ones(len(found), dtype=bool)
+    if topics is not None:
+        keep &= np.isin(found.channel, [cid for cid, name in found.topics.items() if name in topics])
+    if start is not None:
+        keep &= found.log_time >= start
+    if end is not None:
+        keep &= found.log_time < end
+    return found if keep.all() else found.where(keep)
+
+
 def _chunk_offsets(chunk: ChunkRef, records: np.ndarray, wanted: set[int] | None) -> np.ndarray:
     """Message record offsets of the wanted channels (all if None), in record order, checked."""
     return chunk.file.message_offsets(chunk, records, wanted)
 
 
-def _select(file: McapFile, records: np.ndarray, offsets: np.ndarray, topics: set[str] | None,
-            start: int | None, end: int | None) -> Iterator[BagMessage]:
-    if not len(offsets):
-        return
-    channel, sequence, log_time, publish_time, data_start, length = _message_fields(records, offsets)
-    keep = np.ones(len(offsets), dtype=bool)
-    if start is not None:
-        keep &= log_time >= start
-    if end is not None:
-        keep &= log_time < end
-    raw = records.tobytes() if len(offsets) > 8 else None
-    for row in np.flatnonzero(keep)[np.argsort(log_time[keep], kind='stable')]:
-        topic, type_name = _type_of(file, int(channel[row]))
-        if topics is not None and topic not in topics:
-            continue
-        begin, size = int(data_start[row]), int(length[row])
-        data = raw[begin:begin + size] if raw is not None else records[begin:begin + size].tobytes()
-        yield BagMessage(topic, type_name, int(log_time[row]), int(publish_time[row]), data, int(sequence[row]))
+def _messages(file: McapFile, found: Records) -> list[BagMessage]:
+    """One BagMessage per record, in log-time order."""
+    raw = found.buffer.tobytes() if len(found) > 8 else None
+    messages = []
+    for row in np.argsort(found.log_time, kind='stable'):
+        topic, type_name = _type_of(file, int(found.channel[row]))
+        begin, size = int(found.start[row]), int(found.size[row])
+        data = raw[begin:begin + size] if raw is not None else found.buffer[begin:begin + size].tobytes()
+        messages.append(BagMessage(topic, type_name, int(found.log_time[row]), int(found.publish_time[row]), data,
+                                   int(found.sequence[row])))
+    return messages
 
 
 def _chunk_messages(chunk: ChunkRef, topics: set[str] | None, start: int | None,
@@ -275,13 +313,13 @@ def _chunk_messages(chunk: ChunkRef, topics: set[str] | None, start: int | None,
     records = chunk.load()
     if records is None:
         return []
-    wanted = _channel_ids(chunk.file, topics)
-    return list(_select(chunk.file, records, _chunk_offsets(chunk, records, wanted), topics, start, end))
+    offsets = _chunk_offsets(chunk, records, _channel_ids(chunk.file, topics))
+    return _messages(chunk.file, _records(chunk.file, records, offsets, topics, start, end))
 
 
 def _loose_messages(file: McapFile, topics: set[str] | None, start: int | None, end: int | None):
     offsets = np.array(file.loose, dtype=np.int64)
-    return list(_select(file, file.buffer, offsets, topics, start, end))
+    return _messages(file, _records(file, file.buffer, offsets, topics, start, end))
 
 
 def _rebuild_metadata(files: list[McapFile]) -> BagMetadata:

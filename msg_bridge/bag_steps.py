@@ -22,8 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from msg_bridge.bag_mcap import BagWarning, ChunkRef, gather
-from msg_bridge.bag_reader import Reader, _channel_ids, _chunk_offsets, _message_fields
+from msg_bridge.bag_mcap import BagWarning
+from msg_bridge.bag_reader import Reader
+from msg_bridge.bag_records import gather
 from msg_bridge.bag_schema import decode_string
 from msg_bridge.contract import (
     ACTION,
@@ -248,22 +249,6 @@ def step_rows(data: bytes, what: str = 'step message') -> np.ndarray:
     return np.frombuffer(data, dtype='<f8', offset=layout.header).reshape(layout.count, layout.width)
 
 
-def _chunk_steps(chunk: ChunkRef, channels: set[int], start: int | None, end: int | None):
-    records = chunk.load()
-    if records is None:
-        return None
-    offsets = _chunk_offsets(chunk, records, channels)
-    if not len(offsets):
-        return None
-    _, _, log_time, _, data_start, length = _message_fields(records, offsets)
-    keep = np.ones(len(offsets), dtype=bool)
-    if start is not None:
-        keep &= log_time >= start
-    if end is not None:
-        keep &= log_time < end
-    return log_time[keep], data_start[keep], length[keep], records
-
-
 def _env_info_topic(topic: str) -> str:
     """The env description beside a step topic: ``/robot/rl/env_info`` for ``/robot/rl/step``."""
     return topic[:-len('step')] + 'env_info' if topic.endswith('/step') else ENV_INFO_TOPIC
@@ -310,15 +295,12 @@ def read_steps(bag: str | Path | Reader, topic: str = STEP_TOPIC, start: int | N
     skipped = Skipped(strict)
     info, ranges = recorded_envs(bag, _env_info_topic(topic), skipped) if validate else (None, None)
     groups: dict[str, list[tuple[_Layout, np.ndarray, np.ndarray, int]]] = {}
-    for chunk in bag._chunks({topic}, start, end):
-        found = _chunk_steps(chunk, _channel_ids(chunk.file, {topic}), start, end)
-        if found is None:
-            continue
-        log_time, data_start, length, records = found
-        for size in np.unique(length):
-            group = length == size
-            what = f'{chunk.file.path}: {topic} message of {int(size)} bytes'
-            for part in _decode_group(records, data_start[group], log_time[group], int(size), what, skipped):
+    for found in bag.records([topic], start, end):
+        for size in np.unique(found.size):
+            group = found.size == size
+            what = f'{found.path}: {topic} message of {int(size)} bytes'
+            for part in _decode_group(found.buffer, found.start[group], found.log_time[group], int(size), what,
+                                      skipped):
                 groups.setdefault(part[0].columns, []).append(part)
     if strict and bag.skipped:
         path, first = next((file.path, text) for file in bag.files for text in file.skipped.values())
