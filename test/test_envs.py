@@ -11,7 +11,7 @@ import pytest
 
 from msg_bridge.codec import ActionBatch
 from msg_bridge.errors import ConfigError
-from rl_env_sim.envs import make_env
+from rl_env_sim.envs import ENVS, GYMNASIUM, env_entry, make_env, observation_box
 from rl_env_sim.envs.hallway import LEFT, RIGHT
 from rl_env_sim.session import EnvSession
 
@@ -114,6 +114,26 @@ def test_cartpole_runs_through_the_loop_adapter():
     assert env.reset(seed=0).shape == (3, 4) and env.model is None and env.max_episode_steps == 500
     result = env.step(np.array([0, 1, 0]))
     assert result.reward.tolist() == [1.0, 1.0, 1.0]
+
+
+def test_every_registered_env_builds_under_its_own_name():
+    for name in ENVS:
+        env = make_env(name, 2)
+        assert env.name == name and env.reset(seed=0).shape == (2, env.observation_size)
+    assert env_entry('CartPole-v1') is GYMNASIUM and observation_box('hallway') is None
+
+
+@pytest.mark.parametrize('env_id', sorted(GYMNASIUM.boxes))
+def test_a_known_box_fits_the_env_and_its_limits(env_id):
+    low, high = observation_box(env_id)
+    env = make_env(env_id, 8)
+    start = env.reset(seed=0)
+    assert len(low) == len(high) == env.observation_size and np.all(np.less(low, high))
+    assert np.all((start >= low) & (start <= high))
+    space = gym.make(env_id).observation_space  # within the limits the space does give
+    finite = np.isfinite(space.high) & (space.high < 1e30)
+    assert np.all(np.asarray(high)[finite] <= space.high[finite])
+    assert np.all(np.asarray(low)[finite] >= space.low[finite])
 
 
 def test_unknown_env_is_a_config_error():

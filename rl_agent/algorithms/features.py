@@ -6,7 +6,8 @@ The course notes' progression, all over rows of observations (N, D):
 ``polynomial`` (every monomial of the scaled values up to a total degree) and
 ``tiles`` (tile coding: several offset grids, one active tile in each).
 Continuous observations need a box: the bounds come from the config or, for
-the classic-control envs whose velocities are unbounded, from ``KNOWN_BOUNDS``.
+the classic-control envs whose velocities are unbounded, from the env registry
+(``rl_env_sim.envs.observation_box``: what an env knows lives with the envs).
 Tile coding is written here because the one in the course notes (Sutton's
 tiles3) hashes; this one uses a dense, collision-free index per tiling.
 """
@@ -19,20 +20,13 @@ from typing import Protocol
 import numpy as np
 
 from msg_bridge.errors import ConfigError
+from rl_env_sim.envs import observation_box
 
 __all__ = [
-    'Features', 'OneHot', 'Scaled', 'Polynomial', 'TileCoding', 'KNOWN_BOUNDS', 'parse_bounds', 'FEATURE_KINDS',
+    'Features', 'OneHot', 'Scaled', 'Polynomial', 'TileCoding', 'parse_bounds', 'FEATURE_KINDS',
 ]
 
 FEATURE_KINDS = ('one_hot', 'scaled', 'polynomial', 'tiles')
-
-KNOWN_BOUNDS: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
-    # Position and angle at their failure limits; velocities where episodes of a
-    # reasonable policy stay (the observation space leaves them unbounded).
-    'CartPole-v1': ((-2.4, -3.0, -0.21, -3.5), (2.4, 3.0, 0.21, 3.5)),
-    'MountainCar-v0': ((-1.2, -0.07), (0.6, 0.07)),
-}
-"""Observation boxes (low, high) of Gymnasium envs whose observation space is not a useful box."""
 
 
 class Features(Protocol):
@@ -124,19 +118,19 @@ class TileCoding:
 
 
 def parse_bounds(low: str, high: str, env: str, observation_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """The observation box from the ``observation_low`` / ``observation_high`` texts or ``KNOWN_BOUNDS``.
+    """The observation box from the ``observation_low`` / ``observation_high`` texts or the env's known box.
 
     :param low: numbers separated by spaces or commas; empty takes the known box of ``env``.
     :raises ConfigError: no box for the env, a box of the wrong size, or low >= high somewhere.
     """
     if not low and not high:
-        if env not in KNOWN_BOUNDS:
+        known = observation_box(env)
+        if known is None:
             raise ConfigError(
                 f'parameters observation_low/observation_high are empty and env {env!r} has no known box: '
                 f'give {observation_size} numbers each'
             )
-        known_low, known_high = KNOWN_BOUNDS[env]
-        return np.array(known_low), np.array(known_high)
+        return np.array(known[0]), np.array(known[1])
     bounds = []
     for name, text in (('observation_low', low), ('observation_high', high)):
         try:

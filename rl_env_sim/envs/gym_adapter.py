@@ -18,7 +18,15 @@ from msg_bridge.errors import ConfigError
 from rl_env_sim.envs.base import BatchEnv, StepResult
 from rl_env_sim.envs.tabular import TabularEnv, TabularModel
 
-__all__ = ['make_gym_env', 'gym_model', 'GymLoopEnv']
+__all__ = ['make_gym_env', 'gym_model', 'GymLoopEnv', 'GYM_BOXES']
+
+GYM_BOXES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
+    # Position and angle at their failure limits; velocities where episodes of a
+    # reasonable policy stay (the observation space leaves them unbounded).
+    'CartPole-v1': ((-2.4, -3.0, -0.21, -3.5), (2.4, 3.0, 0.21, 3.5)),
+    'MountainCar-v0': ((-1.2, -0.07), (0.6, 0.07)),
+}
+"""Observation boxes (low, high) of Gymnasium envs whose observation space is not a useful box."""
 
 
 def _make(env_id: str, options: dict) -> gym.Env:
