@@ -5,7 +5,7 @@ Builds a bag of 1,000,000 messages of the robot_sim example's four topics
 ``std_msgs/Float64MultiArray``, ``geometry_msgs/Twist``, a quarter each,
 serialized by rclpy as the robot would), then times on it
 
-- ``spec``: ``msg_bridge.dataset_spec.extract`` with examples/robot_spec.yaml
+- ``spec``: ``msg_bridge.spec.extract`` with examples/robot_spec.yaml
   (every field the spec reads, as numpy columns), and the whole
   ``transitions`` call (alignment and episodes included);
 - ``mcap_ros2``: ``bag.Reader.decoded`` (mcap_ros2's decoder from the bag's
@@ -33,7 +33,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 
 from msg_bridge.bag import Reader, Writer
-from msg_bridge.dataset_spec import extract, load_spec, transitions
+from msg_bridge.spec import extract, load_spec, transitions
 
 SPEC = Path(__file__).parent.parent / 'examples' / 'robot_spec.yaml'
 RESULTS = Path(__file__).parent / 'results' / 'spec.json'

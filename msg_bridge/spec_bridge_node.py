@@ -42,12 +42,12 @@ from std_msgs.msg import Float64MultiArray, String
 from msg_bridge.codec import EnvInfo, StepBatch, accept_actions, encode_env_info, encode_step
 from msg_bridge.config import option, validate
 from msg_bridge.contract import step_faults
-from msg_bridge.dataset_spec import check_command, fill_command, live_columns, live_widths, load_spec
 from msg_bridge.drops import DropCounter
 from msg_bridge.errors import BagError, ConfigError, InvalidMessage
 from msg_bridge.message_types import message_class
 from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
+from msg_bridge.spec import check_command, fill_command, live_columns, live_widths, load_spec
 from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
 
 __all__ = ['SpecBridgeConfig', 'SpecBridgeNode', 'main']

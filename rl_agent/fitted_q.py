@@ -97,12 +97,12 @@ def load_dataset(paths: list[str], topic: str = bag.STEP_TOPIC, strict: bool = F
 
 
 def load_spec_dataset(paths: list[str], spec_path: str) -> Dataset:
-    """The transitions a dataset spec (``msg_bridge.dataset_spec``) makes of every bag, merged.
+    """The transitions a dataset spec (``msg_bridge.spec``) makes of every bag, merged.
 
     :raises ConfigError: an invalid spec, or one whose action is continuous (fitted Q needs bins).
     :raises BagError: spec paths a bag lacks, or a bag that gives no transitions.
     """
-    from msg_bridge import dataset_spec
+    from msg_bridge import spec as dataset_spec
 
     spec = dataset_spec.load_spec(spec_path)
     if spec.num_actions is None:
@@ -323,7 +323,7 @@ def _parser() -> argparse.ArgumentParser:
     train_parser.add_argument('--out', required=True, help='directory for policy.npz/.json, loss.png, summary.json')
     train_parser.add_argument('--topic', default=bag.STEP_TOPIC, help='step topic (default %(default)s)')
     train_parser.add_argument('--spec', help='dataset spec YAML: read the bags\' own topics through it '
-                              '(msg_bridge.dataset_spec) instead of the step topic')
+                              '(msg_bridge.spec) instead of the step topic')
     train_parser.add_argument('--episodes', type=int, default=200, help='greedy episodes on the sim env '
                               'when it has no known model (default %(default)s)')
     train_parser.add_argument('--no-progress', action='store_true', help='no progress bar')

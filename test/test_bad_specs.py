@@ -24,8 +24,8 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, Float64MultiArray, Int32
 
 from msg_bridge.bag import Writer
-from msg_bridge.dataset_spec import check_command, live_observation, live_widths, parse_spec
 from msg_bridge.errors import BagError, ConfigError
+from msg_bridge.spec import check_command, live_observation, live_widths, parse_spec
 
 START = 1_000_000_000_000
 SECOND = 1_000_000_000

@@ -13,7 +13,8 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Empty, Float64, Float64MultiArray, String
 
 from msg_bridge.bag import Writer
-from msg_bridge.dataset_spec import (
+from msg_bridge.errors import BagError, ConfigError
+from msg_bridge.spec import (
     Expression,
     fill_command,
     live_observation,
@@ -22,7 +23,6 @@ from msg_bridge.dataset_spec import (
     parse_spec,
     transitions,
 )
-from msg_bridge.errors import BagError, ConfigError
 
 START = 1_000_000_000_000
 SECOND = 1_000_000_000

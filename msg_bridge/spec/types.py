@@ -4,7 +4,7 @@ A spec path is followed with ``getattr`` on live rclpy messages and used to find
 bytes in recorded ones, so it must name only fields the message type declares:
 never ``__class__``, never the ``_pose`` slot behind the ``pose`` property. Both
 sources are turned into one description (type name -> field name -> ``FieldType``)
-that ``dataset_spec.resolve`` checks every path against: the ros2msg schemas a
+that ``paths.resolve`` checks every path against: the ros2msg schemas a
 bag carries (parsed by mcap_ros2's vendored rosidl parser) and, for live
 messages, the rosidl class's own ``get_fields_and_field_types()``.
 

@@ -1,0 +1,166 @@
+"""Time alignment of a dataset spec's series: sample times, zero-order hold, episodes, rewards, transitions.
+
+A robot's topics arrive at their own rates; a learner needs rows of (observation,
+action, reward, next observation, terminated, truncated). The series that
+``extract`` reads are sampled at every action message or every control
+period, each held at its latest value (zero-order hold), cut into episodes by
+a topic, a gap or an episode-id field, and paired into the same
+``msg_bridge.transitions.Transitions`` that ``msg_bridge.bag.transitions``
+makes of a step topic. No ROS import.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from msg_bridge.errors import BagError
+from msg_bridge.spec import limits
+from msg_bridge.spec.extract import Series, extract
+from msg_bridge.spec.spec import Spec, load_spec
+from msg_bridge.transitions import Transitions
+
+__all__ = ['transitions']
+
+
+def _hold(series: Series, at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order hold: the latest value at or before each time, and a mask of times that have one."""
+    index = np.searchsorted(series.time, at, side='right') - 1
+    return series.values[np.maximum(index, 0)], index >= 0
+
+
+def _sum_between(series: Series, start: np.ndarray, stop: np.ndarray) -> np.ndarray:
+    """Sum of the (first column of the) values of messages in (start, stop]."""
+    total = np.concatenate([[0.0], np.cumsum(series.values[:, 0])])
+    after = np.searchsorted(series.time, stop, side='right')
+    return total[after] - total[np.searchsorted(series.time, start, side='right')]
+
+
+def _sample_times(spec: Spec, series: dict[str, Series], stamps: dict[str, np.ndarray]) -> np.ndarray:
+    action = series['_action'].time
+    if spec.period is None:
+        return action
+    observed = [series[name].time for name in spec.paths if len(series[name].time)]
+    if not observed or not len(action):
+        return np.empty(0, np.int64)
+    start = max(int(times[0]) for times in observed)
+    start = max(start, int(action[0]))
+    stop = max(int(times[-1]) for times in observed)
+    width = sum(series[name].values.shape[1] for name in spec.paths)
+    limits.check_sample_rows(spec.period, max(0, stop - start), sum(map(len, stamps.values())), width, spec.source)
+    regular = np.arange(start, stop + 1, int(round(spec.period * 1e9)), dtype=np.int64)
+    if spec.terminated is None:
+        return regular
+    flags = series['_terminated']
+    return np.union1d(regular, flags.time[(flags.values[:, 0] != 0) & (flags.time >= start)])
+
+
+def _episode_labels(spec: Spec, series: dict[str, Series], stamps: dict[str, np.ndarray],
+                    at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An episode label per sample time (equal labels: one episode), and a mask of usable samples."""
+    usable = np.ones(len(at), dtype=bool)
+    if spec.episode_field is not None:
+        values, usable = _hold(series['_episode'], at)
+        change = np.concatenate([[False], values[1:, 0] != values[:-1, 0]])
+        return np.cumsum(change), usable
+    if spec.episode_topic is not None:
+        return np.searchsorted(stamps[spec.episode_topic], at, side='right'), usable
+    if spec.episode_gap is not None:
+        sensed = {spec.action.topic} | {spec.paths[name].topic for name in spec.observed_names()}
+        observed = np.unique(np.concatenate([stamps[topic] for topic in sorted(sensed)]))
+        gap = int(spec.episode_gap * 1e9)
+        index = np.searchsorted(observed, at, side='right') - 1
+        usable = (index >= 0) & (at - observed[np.maximum(index, 0)] <= gap)
+        breaks = observed[1:][np.diff(observed) > gap]
+        return np.searchsorted(breaks, at, side='right'), usable
+    return np.zeros(len(at), dtype=np.int64), usable
+
+
+def _named_columns(spec: Spec, series: dict[str, Series], at: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Every field and observation path held at the sample times, and where all of them exist."""
+    columns, usable = {}, np.ones(len(at), dtype=bool)
+    for name in spec.observed_names():
+        values, present = _hold(series[name], at)
+        columns[name] = values[:, 0] if values.shape[1] == 1 else values
+        usable &= present
+    return columns, usable
+
+
+def transitions(spec: Spec | str | Path, bag) -> Transitions:
+    """The transitions data set a spec makes of a bag (a path or an open ``bag.Reader``).
+
+    Samples are taken at every action message (``per_action``) or every
+    ``period`` (zero-order hold of every topic); consecutive samples of one
+    episode make a transition whose reward is the reward field summed over
+    the messages between them (or its last value, or the expression over the
+    next and ``prev_`` columns) and which is terminated when the terminated
+    field was non-zero in between. A terminal state ends its episode (with a
+    period, each terminated message is also a sample time, so the move into
+    it is kept even when the next episode starts before the next tick); the
+    last transition of every other episode but the bag's last is truncated.
+
+    :raises BagError: spec paths the bag lacks, or no transitions at all.
+    :raises ConfigError: a period or paths that would make more samples or numbers than the bag supports.
+    """
+    from msg_bridge.bag import Reader
+
+    if not isinstance(spec, Spec):
+        spec = load_spec(spec)
+    if not isinstance(bag, Reader):
+        with Reader(bag) as reader:
+            return transitions(spec, reader)
+    series, stamps = extract(spec, bag)
+    data = _assemble(spec, series, stamps)
+    if not len(data):
+        counts = ', '.join(f'{topic}: {len(times)}' for topic, times in sorted(stamps.items()))
+        raise BagError(f'{spec.source}: {bag.path}: the spec gives no transitions (messages per topic: {counts}); '
+                       'need two samples of one episode with every topic seen')
+    return data
+
+
+def _assemble(spec: Spec, series: dict[str, Series], stamps: dict[str, np.ndarray]) -> Transitions:
+    at = _sample_times(spec, series, stamps)
+    columns, usable = _named_columns(spec, series, at)
+    action, has_action = _hold(series['_action'], at)
+    labels, labelled = _episode_labels(spec, series, stamps, at)
+    keep = usable & has_action & labelled
+    at, action, labels = at[keep], action[keep], labels[keep]
+    columns = {name: values[keep] for name, values in columns.items()}
+    if len(at) < 2:
+        return Transitions.empty(1, 1 if spec.bins is not None else action.shape[1])
+    observation = spec.observe(columns)
+    start, stop = at[:-1], at[1:]
+    terminated = _terminal_moves(spec, series, start, stop) & (labels[1:] == labels[:-1])
+    labels = labels + np.concatenate([[0, 0], np.cumsum(terminated)[:-1]])  # a terminal state ends its episode
+    chosen = labels[1:] == labels[:-1]
+    reward = _rewards(spec, series, columns, start, stop)
+    truncated = np.concatenate([labels[2:] != labels[1:-1], [False]]) & ~terminated
+    action_column = spec.action_index(action[:, 0]).astype(np.float64)[:, None] if spec.bins is not None else action
+    _, episode = np.unique(labels[1:][chosen], return_inverse=True)
+    return Transitions(
+        observation=observation[:-1][chosen], action=action_column[:-1][chosen], reward=reward[chosen],
+        next_observation=observation[1:][chosen], terminated=terminated[chosen], truncated=truncated[chosen],
+        env_index=np.zeros(int(chosen.sum()), dtype=np.int64), episode=episode.reshape(-1).astype(np.int64),
+    )
+
+
+def _rewards(spec: Spec, series: dict[str, Series], columns: dict[str, np.ndarray], start: np.ndarray,
+             stop: np.ndarray) -> np.ndarray:
+    if spec.reward_expression is None:
+        reward = series['_reward']
+        if spec.reward_reduce == 'sum':
+            return _sum_between(reward, start, stop)
+        return _hold(reward, stop)[0][:, 0]
+    values = {}
+    for name, value in spec.named(columns).items():
+        values[name], values[f'prev_{name}'] = value[1:], value[:-1]
+    return np.broadcast_to(spec.reward_expression(values), (len(start),)).astype(np.float64)
+
+
+def _terminal_moves(spec: Spec, series: dict[str, Series], start: np.ndarray, stop: np.ndarray) -> np.ndarray:
+    """Moves during which the terminated field was non-zero (none without one)."""
+    if spec.terminated is None:
+        return np.zeros(len(start), dtype=bool)
+    flags = series['_terminated']
+    return _sum_between(Series(flags.time, flags.values != 0), start, stop) > 0
