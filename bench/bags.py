@@ -2,7 +2,7 @@
 
 Three measurements, side by side, written to bench/results/bags.json:
 
-- write: ``msg_bridge.bag.Writer`` in-process, building a 1,000,000-step bag
+- write: ``msg_bridge.bags.Writer`` in-process, building a 1,000,000-step bag
   (one env per message, so 1,000,000 messages; and 64 envs per message);
 - read: the same bags decoded into arrays by ``read_steps`` (the numpy fast
   path, with validation as by default, and without) vs ``mcap_ros2``'s decoder and ``rosbags``'
@@ -37,8 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import msg_bridge.codec  # noqa: E402, F401  (imported by read_steps' validation; not timed)
-from msg_bridge.bag import STEP_TOPIC, Writer, read_steps, transitions  # noqa: E402
-from msg_bridge.bag_schema import encode_float64_multiarray  # noqa: E402
+from msg_bridge.bags import STEP_TOPIC, Writer, read_steps, transitions  # noqa: E402
+from msg_bridge.bags.schema import encode_float64_multiarray  # noqa: E402
 from msg_bridge.codec import step_columns_label  # noqa: E402
 from rl_agent.processes import NodeProcess  # noqa: E402
 

@@ -22,8 +22,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from msg_bridge.bag import read_steps  # noqa: E402
-from msg_bridge.bag_cli import format_info  # noqa: E402
+from msg_bridge.bags import read_steps  # noqa: E402
+from msg_bridge.bags.cli import format_info  # noqa: E402
 from rl_agent.processes import NodeProcess, wait_until  # noqa: E402
 
 RANDOM = {'epsilon_start': 1.0, 'epsilon_end': 1.0}

@@ -32,7 +32,7 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 
-from msg_bridge.bag import Reader, Writer
+from msg_bridge.bags import Reader, Writer
 from msg_bridge.spec import extract, load_spec, transitions
 
 SPEC = Path(__file__).parent.parent / 'examples' / 'robot_spec.yaml'

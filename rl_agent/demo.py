@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from msg_bridge.bag_cli import format_info
+from msg_bridge.bags.cli import format_info
 from rl_agent.algorithms.fitted_q import FittedQConfig
 from rl_agent.algorithms.planning import evaluate_policy, greedy, start_value, value_iteration
 from rl_agent.fitted_q import load_dataset

@@ -1,7 +1,7 @@
 """The ``fitted_q`` command: offline fitted Q iteration on recorded bags.
 
 ``fitted_q train BAG... --out DIR`` reads the step topic of every bag (through
-``msg_bridge.bag``, the one reader), fits Q on the training episodes with a
+``msg_bridge.bags``, the one reader), fits Q on the training episodes with a
 progress bar, validates on the held-out ones, and writes to DIR the policy
 (``policy.npz`` + ``policy.json``, no pickle, served by the learner node with
 ``algorithm:=fitted_q mode:=eval policy_path:=DIR/policy``), ``loss.png``
@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from msg_bridge import bag
-from msg_bridge.bag_cli import warnings_as_lines
+from msg_bridge import bags as bag
+from msg_bridge.bags.cli import warnings_as_lines
 from msg_bridge.config import describe
 from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import BagError, ConfigError, InvalidMessage, PolicyFileError, RlError
@@ -72,7 +72,7 @@ def _infer_counts(data: Transitions, info: EnvInfo | None) -> tuple[int, int | N
 def load_dataset(paths: list[str], topic: str = bag.STEP_TOPIC, strict: bool = False) -> Dataset:
     """The transitions of every bag, merged, and the env they name.
 
-    Invalid step rows are left out (one ``BagWarning`` per kind), as ``msg_bridge.bag.read_steps`` does.
+    Invalid step rows are left out (one ``BagWarning`` per kind), as ``msg_bridge.bags.read_steps`` does.
 
     :param strict: refuse a bag with an invalid row instead.
     :raises BagError: an unreadable bag, no step topic, an empty bag, bad

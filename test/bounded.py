@@ -6,7 +6,7 @@ must not take the test process down with it when it does not. So the work runs i
     from bounded import run_python, run_command
     result = run_python('import numpy; print(numpy.zeros(10).sum())', timeout=10.0)
     returncode, stdout, stderr, peak_mb, seconds = result
-    result = run_command([sys.executable, '-m', 'msg_bridge.bag_cli', 'info', str(path)], timeout=10.0)
+    result = run_command([sys.executable, '-m', 'msg_bridge.bags.cli', 'info', str(path)], timeout=10.0)
     assert result.returncode == 2 and result.peak_mb < 300 and result.seconds < 10
 
 - ``peak_mb`` is the child's peak resident set size (``ru_maxrss``) in MiB. A process's ``ru_maxrss`` starts

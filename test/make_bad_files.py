@@ -34,9 +34,9 @@ import zstandard
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from msg_bridge.bag import ENV_INFO_TOPIC, STEP_TOPIC, Writer  # noqa: E402
-from msg_bridge.bag_mcap import MAGIC, McapFile  # noqa: E402
-from msg_bridge.bag_schema import encode_float64_multiarray, encode_string  # noqa: E402
+from msg_bridge.bags import ENV_INFO_TOPIC, STEP_TOPIC, Writer  # noqa: E402
+from msg_bridge.bags.mcap import MAGIC, McapFile  # noqa: E402
+from msg_bridge.bags.schema import encode_float64_multiarray, encode_string  # noqa: E402
 from msg_bridge.contract import EnvInfo, step_columns_label  # noqa: E402
 
 STEP_TYPE = 'std_msgs/msg/Float64MultiArray'

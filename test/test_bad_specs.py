@@ -23,7 +23,7 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64, Float64MultiArray, Int32
 
-from msg_bridge.bag import Writer
+from msg_bridge.bags import Writer
 from msg_bridge.errors import BagError, ConfigError
 from msg_bridge.spec import check_command, live_observation, live_widths, parse_spec
 

@@ -1,4 +1,4 @@
-"""msg_bridge.bag in-process: round trips, interop with rosbags and mcap_ros2, bad input."""
+"""msg_bridge.bags in-process: round trips, interop with rosbags and mcap_ros2, bad input."""
 
 from __future__ import annotations
 
@@ -19,11 +19,11 @@ from rosbags.rosbag2 import Writer as RosbagsWriter
 from rosbags.typesys import Stores, get_typestore
 from std_msgs.msg import Float64MultiArray, String
 
-from msg_bridge import bag_metadata
-from msg_bridge.bag import BagWarning, Reader, Writer, env_info, read_steps, transitions
-from msg_bridge.bag_mcap import McapFile
-from msg_bridge.bag_metadata import qos_profile
-from msg_bridge.bag_schema import DELIMITER, encode_float64_multiarray, encode_string, message_definition
+from msg_bridge.bags import BagWarning, Reader, Writer, env_info, read_steps, transitions
+from msg_bridge.bags import metadata as bag_metadata
+from msg_bridge.bags.mcap import McapFile
+from msg_bridge.bags.metadata import qos_profile
+from msg_bridge.bags.schema import DELIMITER, encode_float64_multiarray, encode_string, message_definition
 from msg_bridge.codec import EnvInfo, StepBatch, encode_env_info, encode_step, step_array, step_columns_label
 from msg_bridge.errors import BagError, InvalidMessage
 from msg_bridge.message_types import message_class

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from launch import executable
 
-from msg_bridge.bag import read_steps
-from msg_bridge.bag_cli import format_info
+from msg_bridge.bags import read_steps
+from msg_bridge.bags.cli import format_info
 
 BAG = Path(__file__).resolve().parents[1] / 'bags' / 'frozenlake_random'
 

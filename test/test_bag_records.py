@@ -9,10 +9,10 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 
-from msg_bridge.bag import Reader, Writer
-from msg_bridge.bag_metadata import qos_profile
-from msg_bridge.bag_records import gather
-from msg_bridge.bag_schema import encode_float64_multiarray, encode_string, message_definition
+from msg_bridge.bags import Reader, Writer
+from msg_bridge.bags.metadata import qos_profile
+from msg_bridge.bags.records import gather
+from msg_bridge.bags.schema import encode_float64_multiarray, encode_string, message_definition
 from msg_bridge.errors import BagError
 from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
 

@@ -12,7 +12,7 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Empty, Float64, Float64MultiArray, String
 
-from msg_bridge.bag import Writer
+from msg_bridge.bags import Writer
 from msg_bridge.errors import BagError, ConfigError
 from msg_bridge.spec import (
     Expression,

@@ -22,9 +22,9 @@ from disks import fill, tmpfs
 from launch import executable, wait_until
 from rosbags.rosbag2 import Reader as RosbagsReader
 
-from msg_bridge.bag import BagWarning, Reader, read_steps
-from msg_bridge.bag_metadata import METADATA_FILE
-from msg_bridge.bag_writer import RESERVE_FILE, Writer
+from msg_bridge.bags import BagWarning, Reader, read_steps
+from msg_bridge.bags.metadata import METADATA_FILE
+from msg_bridge.bags.writer import RESERVE_FILE, Writer
 from msg_bridge.contract import EnvInfo, StepBatch
 from msg_bridge.errors import BagError, ConfigError
 from msg_bridge.outputs import check_writable, describe_write_error
@@ -161,7 +161,7 @@ def test_disks_writer_file_size_limit_in_a_child_keeps_what_reached_the_disk(tmp
     code = textwrap.dedent(f'''
         import resource, signal
         import numpy as np
-        from msg_bridge.bag_writer import Writer
+        from msg_bridge.bags.writer import Writer
         from msg_bridge.errors import BagError
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
         resource.setrlimit(resource.RLIMIT_FSIZE, (400_000, 400_000))

@@ -7,7 +7,7 @@ import signal
 import pytest
 from test_closed_loop import GAMMA, TRAINED, exact_values
 
-from msg_bridge.bag import read_steps
+from msg_bridge.bags import read_steps
 from rl_agent.policy_file import load_arrays
 
 ENV = {'env': 'FrozenLake-v1', 'num_envs': 64, 'resend_period': 0.2}

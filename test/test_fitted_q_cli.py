@@ -1,6 +1,6 @@
 """The ``fitted_q`` command on rosbag2 bags: train, evaluate, and the errors it names.
 
-The bags are written with ``msg_bridge.bag.Writer`` from a seeded
+The bags are written with ``msg_bridge.bags.Writer`` from a seeded
 random-policy rollout of the sim env (one step message per batch step and the
 latched ``/rl/env_info``, as the recorder writes them); the shipped bags in
 ``bags/`` are used instead where they exist.
@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from msg_bridge import bag
-from msg_bridge.bag_schema import encode_float64_multiarray, encode_string
+from msg_bridge import bags as bag
+from msg_bridge.bags.schema import encode_float64_multiarray, encode_string
 from msg_bridge.codec import EnvInfo, step_columns_label
 from rl_agent.algorithms.fitted_q import collect_rows
 from rl_agent.fitted_q import load_policy, main

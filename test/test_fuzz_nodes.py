@@ -63,7 +63,7 @@ from nav_msgs.msg import Odometry
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from msg_bridge.bag import Reader
+from msg_bridge.bags import Reader
 from msg_bridge.codec import (
     ActionBatch,
     BatchRequest,

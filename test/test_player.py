@@ -11,10 +11,10 @@ from std_msgs.msg import Float64MultiArray, String
 from test_bag import INFO, step_rows
 from test_recorder import ros_node, trigger
 
-from msg_bridge.bag import BagMessage, Reader, Writer
-from msg_bridge.bag_metadata import qos_profile
-from msg_bridge.bag_play import Playback
-from msg_bridge.bag_schema import encode_float64_multiarray
+from msg_bridge.bags import BagMessage, Reader, Writer
+from msg_bridge.bags.metadata import qos_profile
+from msg_bridge.bags.playback import Playback
+from msg_bridge.bags.schema import encode_float64_multiarray
 from msg_bridge.codec import ActionBatch, EnvInfo, encode_env_info, step_array, step_columns_label
 from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
 from rl_agent.algorithms.planning import greedy

@@ -14,9 +14,9 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
-from msg_bridge.bag import BagWarning, Reader, env_info, read_steps, transitions
-from msg_bridge.bag_cli import format_info
-from msg_bridge.bag_record import StepGaps
+from msg_bridge.bags import BagWarning, Reader, env_info, read_steps, transitions
+from msg_bridge.bags.cli import format_info
+from msg_bridge.bags.recording import StepGaps
 from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
 
 

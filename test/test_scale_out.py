@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from netns import TestNetwork
 
-from msg_bridge.bag import read_steps
+from msg_bridge.bags import read_steps
 from msg_bridge.config import parameter_arguments
 from rl_agent.algorithms.planning import greedy
 from rl_agent.policy_file import load_arrays

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from launch import wait_until
 
-from msg_bridge.bag import read_steps
+from msg_bridge.bags import read_steps
 
 SECONDS = float(os.environ.get('SOAK_SECONDS', '60'))
 WARM_UP = min(20.0, SECONDS / 3)

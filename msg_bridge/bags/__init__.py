@@ -20,16 +20,16 @@ goes in and out as CDR bytes.
 
 from __future__ import annotations
 
-from msg_bridge.bag_mcap import BagWarning
-from msg_bridge.bag_reader import (  # the private helpers: msg_bridge.dataset_spec walks chunks with them
+from msg_bridge.bags.mcap import BagWarning
+from msg_bridge.bags.reader import (  # the private helpers: msg_bridge.dataset_spec walks chunks with them
     BagMessage,
     Reader,
     _channel_ids,  # noqa: F401
     _chunk_offsets,  # noqa: F401
     _message_fields,  # noqa: F401
 )
-from msg_bridge.bag_records import Records, gather
-from msg_bridge.bag_steps import (
+from msg_bridge.bags.records import Records, gather
+from msg_bridge.bags.steps import (
     ENV_INFO_TOPIC,
     STEP_TOPIC,
     Skipped,
@@ -39,7 +39,7 @@ from msg_bridge.bag_steps import (
     step_rows,
     transitions,
 )
-from msg_bridge.bag_writer import COMPRESSIONS, Writer
+from msg_bridge.bags.writer import COMPRESSIONS, Writer
 
 __all__ = [
     'BagWarning',

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from msg_bridge.bag import STEP_TOPIC, Reader, read_steps
+from msg_bridge.bags import STEP_TOPIC, Reader, read_steps
 from msg_bridge.config import parameter_arguments
 from msg_bridge.errors import BagError, RlError
 from msg_bridge.outputs import check_writable
@@ -88,7 +88,7 @@ def format_info(path: str | Path) -> str:
 
 
 def _record(options: argparse.Namespace, extra: list[str]) -> int:
-    from msg_bridge.recorder_node import main as recorder
+    from msg_bridge.bags.recorder_node import main as recorder
 
     values = {
         'output': options.output, 'topics': ','.join(options.topics) if options.topics else None,
@@ -99,7 +99,7 @@ def _record(options: argparse.Namespace, extra: list[str]) -> int:
 
 
 def _play(options: argparse.Namespace, extra: list[str]) -> int:
-    from msg_bridge.player_node import main as player
+    from msg_bridge.bags.player_node import main as player
 
     values = {
         'bag': options.bag, 'rate': options.rate, 'loop': options.loop or None,

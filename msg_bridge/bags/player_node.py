@@ -1,9 +1,9 @@
 """The player node: a recorded bag published again, with its recorded timing.
 
-It opens the bag with ``msg_bridge.bag.Reader``, advertises each topic with
+It opens the bag with ``msg_bridge.bags.Reader``, advertises each topic with
 the QoS its publishers offered at recording time (so ``/rl/env_info`` is
 latched again), optionally waits for subscribers, and publishes the recorded
-CDR bytes as they fall due (``msg_bridge.bag_play.Playback``: rate, loop,
+CDR bytes as they fall due (``msg_bridge.bags.playback.Playback``: rate, loop,
 start offset, duration, pause). With ``clock`` > 0 it publishes the bag time
 on ``/clock`` for nodes run with ``use_sim_time``. Replaying a recorded env
 session into a learner in ``train`` mode trains it as the live env would.
@@ -24,9 +24,9 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
-from msg_bridge.bag import Reader
-from msg_bridge.bag_metadata import TopicInfo
-from msg_bridge.bag_play import Playback, PlayerConfig, parse_remap
+from msg_bridge.bags import Reader
+from msg_bridge.bags.metadata import TopicInfo
+from msg_bridge.bags.playback import Playback, PlayerConfig, parse_remap
 from msg_bridge.errors import BagError, ConfigError, InvalidMessage
 from msg_bridge.message_types import message_class
 from msg_bridge.node_main import run_node

@@ -4,10 +4,10 @@ The reader takes any rosbag2 MCAP bag (Humble's metadata version 5 to
 Jazzy's 9, or a bare ``.mcap``), in log-time order across split files, with
 topic and time filters. A bag cut short by a crash (no footer, no
 metadata.yaml) is read to its last complete chunk with a ``BagWarning``; so is
-a bag with corrupt chunks or records (``msg_bridge.bag_mcap`` checks every
+a bag with corrupt chunks or records (``msg_bridge.bags.mcap`` checks every
 size and offset before using it, and counts what it skips). No ROS import:
-data comes out as CDR bytes; ``msg_bridge.bag_steps`` decodes the step topic
-in bulk through ``records`` (``msg_bridge.bag_records``).
+data comes out as CDR bytes; ``msg_bridge.bags.steps`` decodes the step topic
+in bulk through ``records`` (``msg_bridge.bags.records``).
 """
 
 from __future__ import annotations
@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 from mcap.records import Schema
 
-from msg_bridge import bag_metadata
-from msg_bridge.bag_mcap import MESSAGE_HEADER, BagWarning, ChunkRef, McapFile
-from msg_bridge.bag_metadata import METADATA_FILE, BagMetadata, FileInfo, TopicInfo
-from msg_bridge.bag_records import Records, gather
+from msg_bridge.bags import metadata as bag_metadata
+from msg_bridge.bags.mcap import MESSAGE_HEADER, BagWarning, ChunkRef, McapFile
+from msg_bridge.bags.metadata import METADATA_FILE, BagMetadata, FileInfo, TopicInfo
+from msg_bridge.bags.records import Records, gather
 from msg_bridge.errors import BagError
 
 __all__ = ['BagWarning', 'BagMessage', 'Reader']

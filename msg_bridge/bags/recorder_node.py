@@ -1,4 +1,4 @@
-"""The recorder node: chosen topics into a rosbag2 bag, through ``msg_bridge.bag.Writer``.
+"""The recorder node: chosen topics into a rosbag2 bag, through ``msg_bridge.bags.Writer``.
 
 It looks for matching topics every ``discovery_period`` (by name, by regex,
 or by default everything under ``/rl``) and subscribes raw, so messages go
@@ -32,8 +32,8 @@ from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from msg_bridge.bag import Writer
-from msg_bridge.bag_record import RecorderConfig, StepGaps, TopicFilter
+from msg_bridge.bags import Writer
+from msg_bridge.bags.recording import RecorderConfig, StepGaps, TopicFilter
 from msg_bridge.codec import accept_steps, decode_env_info
 from msg_bridge.contract import EnvInfo, EnvRanges
 from msg_bridge.drops import DropCounter

@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from msg_bridge.bag_mcap import BagWarning
-from msg_bridge.bag_reader import Reader
-from msg_bridge.bag_records import gather
-from msg_bridge.bag_schema import decode_string
+from msg_bridge.bags.mcap import BagWarning
+from msg_bridge.bags.reader import Reader
+from msg_bridge.bags.records import gather
+from msg_bridge.bags.schema import decode_string
 from msg_bridge.contract import (
     ACTION,
     ENV_INDEX,

@@ -1,7 +1,7 @@
 """The rosbag2 bag writer: a directory with metadata.yaml and split, chunked MCAP files.
 
-Kept apart from the reader (``msg_bridge.bag``) so writing and reading can change
-independently; ``msg_bridge.bag`` re-exports ``Writer`` for existing callers.
+Kept apart from the reader (``msg_bridge.bags``) so writing and reading can change
+independently; ``msg_bridge.bags`` re-exports ``Writer`` for existing callers.
 No ROS import: data goes in as CDR bytes.
 
 A full or failing disk must not cost what was already written. The writer
@@ -27,9 +27,9 @@ from mcap.records import Channel, DataEnd, Footer, Schema
 from mcap.writer import MCAP0_MAGIC, CompressionType
 from mcap.writer import Writer as McapWriter
 
-from msg_bridge import bag_metadata
-from msg_bridge.bag_metadata import METADATA_FILE, BagMetadata, FileInfo, TopicInfo
-from msg_bridge.bag_schema import message_definition, type_hash
+from msg_bridge.bags import metadata as bag_metadata
+from msg_bridge.bags.metadata import METADATA_FILE, BagMetadata, FileInfo, TopicInfo
+from msg_bridge.bags.schema import message_definition, type_hash
 from msg_bridge.errors import BagError
 from msg_bridge.outputs import describe_write_error
 
@@ -37,7 +37,7 @@ __all__ = ['Writer', 'COMPRESSIONS']
 
 COMPRESSIONS = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4}
 ROS_DISTRO = 'jazzy'
-LIBRARY = 'ros2_rl msg_bridge.bag'
+LIBRARY = 'ros2_rl msg_bridge.bags'
 RESERVE_FILE = '.ros2_rl-reserve'
 RESERVE_BYTES = 256 << 10
 """Room kept for ending a bag on a full disk: a footer and metadata.yaml (a few kB per topic or file)."""

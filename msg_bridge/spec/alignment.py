@@ -5,7 +5,7 @@ action, reward, next observation, terminated, truncated). The series that
 ``extract`` reads are sampled at every action message or every control
 period, each held at its latest value (zero-order hold), cut into episodes by
 a topic, a gap or an episode-id field, and paired into the same
-``msg_bridge.transitions.Transitions`` that ``msg_bridge.bag.transitions``
+``msg_bridge.transitions.Transitions`` that ``msg_bridge.bags.transitions``
 makes of a step topic. No ROS import.
 """
 
@@ -103,7 +103,7 @@ def transitions(spec: Spec | str | Path, bag) -> Transitions:
     :raises BagError: spec paths the bag lacks, or no transitions at all.
     :raises ConfigError: a period or paths that would make more samples or numbers than the bag supports.
     """
-    from msg_bridge.bag import Reader
+    from msg_bridge.bags import Reader
 
     if not isinstance(spec, Spec):
         spec = load_spec(spec)

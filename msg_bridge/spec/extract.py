@@ -69,9 +69,9 @@ def extract(spec: Spec, reader) -> tuple[dict[str, Series], dict[str, np.ndarray
 def _topic_records(reader, topics: set[str]) -> dict[str, list[tuple]]:
     """(records, data starts, sizes, log times) of each topic's messages, chunk by chunk, without a copy.
 
-    The chunk walk is ``msg_bridge.bag``'s own (the one ``read_steps`` uses).
+    The chunk walk is ``msg_bridge.bags``'s own (the one ``read_steps`` uses).
     """
-    from msg_bridge.bag import _channel_ids, _chunk_offsets
+    from msg_bridge.bags.reader import _channel_ids, _chunk_offsets
 
     parts: dict[str, list[tuple]] = {topic: [] for topic in topics}
     for chunk in reader._chunks(topics, None, None):
@@ -85,7 +85,7 @@ def _topic_records(reader, topics: set[str]) -> dict[str, list[tuple]]:
 
 
 def _add_parts(parts: dict[str, list[tuple]], file, records: np.ndarray, offsets: np.ndarray) -> None:
-    from msg_bridge.bag import _message_fields
+    from msg_bridge.bags.reader import _message_fields
 
     if not len(offsets):
         return

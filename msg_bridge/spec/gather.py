@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from msg_bridge.bag_mcap import gather
+from msg_bridge.bags import gather
 from msg_bridge.errors import BagError
 from msg_bridge.spec.paths import FieldPath
 from msg_bridge.spec.types import STRINGS, FieldType
