@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from math import comb
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 from msg_bridge.codec import ActionBatch, EnvInfo, step_array
 from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import TransitionBuilder, Transitions
-from rl_agent.algorithms import ALGORITHMS
+from rl_agent.algorithms import ALGORITHMS, policy_metadata
 from rl_agent.algorithms.features import OneHot, Polynomial, TileCoding, parse_bounds
 from rl_agent.algorithms.function_approx import QApprox, QApproxConfig, bellman_target, build_q_approx
 from rl_agent.algorithms.mlp import MLP, SGD, Adam
@@ -189,7 +190,7 @@ def test_replay_is_a_sliding_window_of_1000_paced_by_transitions_per_update():
 
 def test_q_approx_policy_file_round_trip(tmp_path):
     agent = build_q_approx(CARTPOLE, QApproxConfig(features='tiles', hidden_layers=1, hidden_units=16, seed=4))
-    save_arrays(tmp_path / 'q', agent.state(), agent.metadata())
+    save_arrays(tmp_path / 'q', agent.state(), policy_metadata('q_approx', agent))
     arrays, _ = load_arrays(tmp_path / 'q')
     assert arrays['weight_0'].shape == (8 * 9**4, 16)
     other = build_q_approx(CARTPOLE, QApproxConfig(features='tiles', hidden_layers=1, hidden_units=16, seed=5))
@@ -266,22 +267,29 @@ def test_q_approx_learns_cartpole_to_the_cap():
 
 
 @pytest.mark.slow
-def test_q_approx_linear_tile_coding_climbs_mountain_car():
+def test_q_approx_linear_tile_coding_climbs_mountain_car_on_three_seeds():
     # Sutton and Barto's example: linear Q over tile coding, SGD, greedy from an
     # optimistic start (Q near 0, rewards -1), undiscounted. -200 is never reaching the goal.
+    # Measured over seeds 0-9 (greedy mean over 20 episodes): -118.7 to -168.7, so "> -160"
+    # holds on the mean over seeds, not on each seed (seed 2: -168.7).
     config = QApproxConfig(features='tiles', hidden_layers=0, optimizer='sgd', learning_rate=0.05, gamma=1.0,
                            epsilon_start=0.0, epsilon_end=0.0, batch_size=32, learning_starts=64, target_every=50)
-    agent = build_q_approx(EnvInfo(env='MountainCar-v0', num_envs=8, observation_size=2, num_actions=3), config)
-    untrained = greedy_returns(agent, 'MountainCar-v0', 20, seed=7)
-    start = time.monotonic()
-    train(agent, 'MountainCar-v0', 8, 30_000)
-    elapsed = time.monotonic() - start
-    returns = greedy_returns(agent, 'MountainCar-v0', 20, seed=7)
-    print(f'MountainCar-v0 q_approx (8x9x9 tiles, linear, SGD): 30000 env steps, {elapsed:.1f} s; '
-          f'greedy mean return over 20 episodes {returns.mean():.1f} (best {returns.max():.0f}), '
-          f'untrained {untrained.mean():.1f}')
-    assert untrained.max() == -200.0
-    assert returns.mean() > -160.0
+    means = []
+    for seed in range(3):
+        agent = build_q_approx(EnvInfo(env='MountainCar-v0', num_envs=8, observation_size=2, num_actions=3),
+                               replace(config, seed=seed))
+        untrained = greedy_returns(agent, 'MountainCar-v0', 20, seed=7)
+        start = time.monotonic()
+        train(agent, 'MountainCar-v0', 8, 30_000)
+        elapsed = time.monotonic() - start
+        returns = greedy_returns(agent, 'MountainCar-v0', 20, seed=7)
+        print(f'MountainCar-v0 q_approx (8x9x9 tiles, linear, SGD), seed {seed}: 30000 env steps, {elapsed:.1f} s; '
+              f'greedy mean return over 20 episodes {returns.mean():.1f} (best {returns.max():.0f}), '
+              f'untrained {untrained.mean():.1f}')
+        assert untrained.max() == -200.0
+        assert returns.mean() > -175.0
+        means.append(returns.mean())
+    assert np.mean(means) > -160.0
 
 
 def test_q_approx_trains_on_cartpole_through_ros(launch, tmp_path):
