@@ -7,27 +7,23 @@ chunked and indexed by the ``mcap`` package, optionally zstd or lz4
 compressed, and a ``rosbag2`` metadata record; so ``ros2 bag info``,
 ``ros2 bag play``, rosbags and Foxglove open it.
 
-This module is the face of the bag modules, so users import one name:
-``bag_writer.Writer`` writes; ``bag_reader.Reader`` reads any rosbag2 MCAP bag
+This package's face re-exports the public names, so users import one:
+``writer.Writer`` writes; ``reader.Reader`` reads any rosbag2 MCAP bag
 (Humble's metadata version 5 to Jazzy's 9, or a bare ``.mcap``) in log-time
-order, bounded against corrupt and hostile files (``bag_mcap``,
-``bag_metadata``); ``Reader.records`` yields a chunk's messages as arrays
-(``bag_records.Records``) for bulk decoders; ``bag_steps.read_steps`` decodes the step topic in bulk
-with numpy and leaves out invalid rows, and ``transitions`` turns a bag into
-the offline data set fitted-Q and the replay buffer use. No ROS import: data
-goes in and out as CDR bytes.
+order, bounded against corrupt and hostile files (``mcap``, ``metadata``);
+``Reader.records`` yields a chunk's messages as arrays (``records.Records``)
+for bulk decoders; ``steps.read_steps`` decodes the step topic in bulk with
+numpy and leaves out invalid rows, and ``steps.transitions`` turns a bag into
+the offline data set fitted-Q and the replay buffer use. ``recording`` and
+``playback`` are the ROS-free cores of ``recorder_node`` and ``player_node``
+(the only modules here that import rclpy); ``cli`` is the ``bag`` command.
+No ROS import in this face: data goes in and out as CDR bytes.
 """
 
 from __future__ import annotations
 
 from msg_bridge.bags.mcap import BagWarning
-from msg_bridge.bags.reader import (  # the private helpers: msg_bridge.dataset_spec walks chunks with them
-    BagMessage,
-    Reader,
-    _channel_ids,  # noqa: F401
-    _chunk_offsets,  # noqa: F401
-    _message_fields,  # noqa: F401
-)
+from msg_bridge.bags.reader import BagMessage, Reader
 from msg_bridge.bags.records import Records, gather
 from msg_bridge.bags.steps import (
     ENV_INFO_TOPIC,

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from msg_bridge.bags import STEP_TOPIC, Reader, read_steps
+from msg_bridge.bags.reader import Reader
+from msg_bridge.bags.steps import STEP_TOPIC, read_steps
 from msg_bridge.config import parameter_arguments
 from msg_bridge.errors import BagError, RlError
 from msg_bridge.outputs import check_writable

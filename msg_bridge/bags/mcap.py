@@ -1,7 +1,7 @@
 """A read-only walk over the records of one MCAP file, chunk by chunk, in numpy.
 
 The ``mcap`` package reads a whole file through its summary, and builds a
-Python object per message. ``msg_bridge.bags`` needs two things it does not
+Python object per message. ``msg_bridge.bags.reader`` needs two things it does not
 give: a file cut short by a crash (no summary, no footer) read up to its last
 complete chunk, and the messages of one channel as arrays of offsets into a
 decompressed chunk, so the step topic decodes without a Python object per

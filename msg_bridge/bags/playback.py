@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
-from msg_bridge.bags import BagMessage
+from msg_bridge.bags.reader import BagMessage
 from msg_bridge.config import option, validate
 from msg_bridge.errors import ConfigError
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from msg_bridge.bags import COMPRESSIONS
+from msg_bridge.bags.writer import COMPRESSIONS
 from msg_bridge.config import option, validate
 from msg_bridge.contract import ENV_INDEX, EPISODE, STEP
 from msg_bridge.env_slots import EnvSlots, grow_rows

@@ -7,7 +7,7 @@ operations instead. So a reader also yields ``Records``: one read-only buffer
 wanted message in it, its channel, topic, times and the place of its payload
 (the serialized CDR bytes) in the buffer. ``gather`` picks the same bytes of
 every payload at once. Nothing here knows the storage format: a storage
-builds ``Records`` from its own container (``bag_mcap`` for MCAP).
+builds ``Records`` from its own container (``msg_bridge.bags.mcap`` for MCAP).
 """
 
 from __future__ import annotations

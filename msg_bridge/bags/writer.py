@@ -1,7 +1,7 @@
 """The rosbag2 bag writer: a directory with metadata.yaml and split, chunked MCAP files.
 
-Kept apart from the reader (``msg_bridge.bags``) so writing and reading can change
-independently; ``msg_bridge.bags`` re-exports ``Writer`` for existing callers.
+Kept apart from the reader (``msg_bridge.bags.reader``) so writing and reading can
+change independently; ``msg_bridge.bags`` re-exports ``Writer``.
 No ROS import: data goes in as CDR bytes.
 
 A full or failing disk must not cost what was already written. The writer
