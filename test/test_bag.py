@@ -28,7 +28,6 @@ from msg_bridge.codec import EnvInfo, StepBatch, encode_env_info, encode_step, s
 from msg_bridge.errors import BagError, InvalidMessage
 from msg_bridge.message_types import message_class
 from msg_bridge.topics import ENV_INFO_TOPIC, STEP_TOPIC
-from msg_bridge.transitions import pair_rows
 
 FLOAT_ARRAY = 'std_msgs/msg/Float64MultiArray'
 STRING = 'std_msgs/msg/String'
@@ -112,14 +111,17 @@ def test_bag_filters_by_topic_and_time(tmp_path):
     np.testing.assert_array_equal(steps.rows, np.vstack(step_rows(50)[10:20]))
 
 
-def test_bag_transitions_equal_pairing_the_rows(tmp_path):
-    batches = step_rows(120)
-    data = transitions(write_bag(tmp_path / 'run', batches))
-    expected = pair_rows(np.vstack(batches), 1)
-    assert len(data) == 3 * 100  # 20 episodes of 5 moves in each of 3 envs
-    for name in expected.__dataclass_fields__:
-        np.testing.assert_array_equal(getattr(data, name), getattr(expected, name))
-    assert data.terminated.sum() == 3 * 20
+def test_bag_transitions_are_the_moves_step_rows_wrote(tmp_path):
+    data = transitions(write_bag(tmp_path / 'run', step_rows(120)))
+    # By hand from step_rows: move s (1-5) of episode e is batch t = 6e + s; env k moves
+    # from position k + 0.5(t - 1) to k + 0.5t under action t % 2 for reward 1, ending at s = 5.
+    expected = np.array([(k, t // 6, k + 0.5 * (t - 1), t % 2, 1.0, k + 0.5 * t, t % 6 == 5, 0.0)
+                         for t in range(120) if t % 6 for k in range(3)])
+    got = np.column_stack([data.env_index, data.episode, data.observation[:, 0], data.action[:, 0], data.reward,
+                           data.next_observation[:, 0], data.terminated, data.truncated])
+    order = np.lexsort((got[:, 5], got[:, 0]))
+    np.testing.assert_array_equal(got[order], expected[np.lexsort((expected[:, 5], expected[:, 0]))])
+    assert len(data) == 3 * 100 and data.terminated.sum() == 3 * 20  # 20 episodes of 5 moves in each of 3 envs
 
 
 def test_bag_fast_path_reads_rclpy_serialized_steps(tmp_path):
