@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from launch import executable
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
 
 from msg_bridge.bags import read_steps
 from msg_bridge.bags.cli import format_info
@@ -33,10 +35,18 @@ def test_bag_cli_to_npz_writes_the_step_columns(tmp_path):
                             timeout=60)
     assert result.returncode == 0, result.stderr
     arrays = np.load(out)
-    steps = read_steps(BAG)
-    np.testing.assert_array_equal(arrays['rows'], steps.rows)
-    np.testing.assert_array_equal(arrays['observation'], steps.observation)
-    assert str(arrays['columns']) == steps.columns
+    # Ground truth from an independent reader: rosbags deserializes each step message.
+    with AnyReader([BAG], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        steps = [reader.deserialize(raw, connection.msgtype) for connection, _, raw in reader.messages()
+                 if connection.topic == '/rl/step']
+    rows = np.vstack([message.data.reshape(message.layout.dim[0].size, message.layout.dim[1].size)
+                      for message in steps])
+    labels = {message.layout.dim[1].label for message in steps}
+    np.testing.assert_array_equal(arrays['rows'], rows)
+    assert len(labels) == 1 and str(arrays['columns']) == labels.pop()
+    *_, observation = str(arrays['columns']).split(',')  # the label's last group, 'obs[width]'
+    width = int(observation.removeprefix('obs[').removesuffix(']'))
+    np.testing.assert_array_equal(arrays['observation'], rows[:, rows.shape[1] - width:])
 
 
 def test_bag_cli_refuses_a_missing_bag_in_one_line(tmp_path):
