@@ -1,4 +1,4 @@
-"""Checks of a saved fitted-Q function's arrays, before ``fitted_q.q_function`` rebuilds it.
+"""Checks of a saved fitted-Q function's arrays, before ``qfunctions.q_function`` rebuilds it.
 
 A fitted Q is served from a file (``fitted_q train`` writes it, the learner
 and ``fitted_q eval`` read it), so its arrays are input: a forest whose child

@@ -1,0 +1,88 @@
+"""The learner's face of fitted Q: serve a saved fitted policy, or fit online from the steps it sees.
+
+Kept apart from the backup loop so the learner node's agent (acting,
+refitting, saving and loading arrays) reads on its own; it calls
+``fitted_q_iteration`` like any other user.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from msg_bridge.transitions import Transitions
+from rl_agent.algorithms.fitted_q.backup import fitted_q_iteration
+from rl_agent.algorithms.fitted_q.checks import check_q_arrays
+from rl_agent.algorithms.fitted_q.config import FittedQConfig
+from rl_agent.algorithms.fitted_q.qfunctions import QFunction, q_function
+from rl_agent.algorithms.planning import greedy
+from rl_agent.algorithms.q_learning import epsilon_greedy
+
+__all__ = ['FittedQAgent']
+
+class FittedQAgent:
+    """Fitted Q behind the ``Agent`` protocol of the learner node.
+
+    In eval mode it serves a policy ``fitted_q train`` saved (``load_state``).
+    In train mode it is the notes' online fitted Q: it acts epsilon-greedily
+    with the current fit, keeps every transition, and every ``refit_every``
+    env steps refits from scratch on all of them (with no fit yet it acts
+    uniformly at random).
+    """
+
+    per_env_arrays: tuple[str, ...] = ()
+
+    def __init__(self, num_actions: int, num_states: int | None, config: FittedQConfig,
+                 observation_size: int | None = None) -> None:
+        self.num_actions, self.num_states, self.config = num_actions, num_states, config
+        self.observation_size = observation_size  # bounds a saved forest's split columns, when known
+        self.q: QFunction | None = None
+        self.rng = np.random.default_rng(config.seed)
+        self.data: list[Transitions] = []
+        self.steps = 0
+        self.fitted_at = 0
+        self.fits = 0
+
+    @property
+    def epsilon(self) -> float:
+        return self.config.epsilon if self.q is not None else 1.0
+
+    def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
+        values = np.zeros((len(observation), self.num_actions)) if self.q is None else self.q.values(observation)
+        if not explore:
+            return greedy(values)
+        return epsilon_greedy(values, self.epsilon, self.rng)
+
+    def update(self, batch: Transitions) -> dict[str, float]:
+        self.steps += len(batch)
+        if len(batch):
+            self.data.append(batch)
+        if self.steps - self.fitted_at < self.config.refit_every or not self.data:
+            return {}
+        everything = Transitions.concatenate(self.data)
+        self.data = [everything]
+        result = fitted_q_iteration(everything, self.config, self.num_actions, self.num_states)
+        self.q, self.fitted_at = result.q, self.steps
+        self.fits += 1
+        last = result.history[-1]
+        return {'losses/train_loss': last.train_loss, 'losses/holdout_loss': last.holdout_loss,
+                'charts/fits': float(self.fits), 'charts/iterations': float(len(result.history))}
+
+    def state(self) -> dict[str, np.ndarray]:
+        if self.q is None:
+            return {}
+        return {**self.q.state(), 'regressor': np.array(self.q.kind)}
+
+    def load_state(self, arrays: dict[str, np.ndarray]) -> None:
+        """Serve a saved fit.
+
+        :raises PolicyFileError: when it names no regressor, fits another env or is malformed.
+        """
+        check_q_arrays(arrays, self.num_actions, self.num_states, self.observation_size)
+        self.q = q_function(str(arrays['regressor']), arrays)
+
+    def metadata(self) -> dict:
+        return {'algorithm': 'fitted_q', 'steps': self.steps, 'config': dataclasses.asdict(self.config),
+                'regressor': self.q.kind if self.q is not None else self.config.regressor, 'fits': self.fits,
+                'num_actions': self.num_actions, 'num_states': self.num_states}

@@ -1,0 +1,207 @@
+"""One backup loop for fitted Q iteration (FQI) and fitted Q evaluation (FQE), with held-out validation.
+
+Offline RL as the course notes state it: each iteration regresses, on the
+whole data set at once, Q_k(s, a) <- r + gamma * V_{k-1}(s'), with no
+bootstrap after ``terminated`` (the MDP ended) and a bootstrap after
+``truncated`` (only the time limit ended the episode). FQI and FQE differ
+only in V: FQI takes max_a' Q_{k-1}(s', a') (the greedy policy's value, so
+Q climbs towards the optimum), FQE takes Q_{k-1}(s', pi(s')) of the policy
+it evaluates. ``run_backups`` is that loop and ``next_action`` the one
+parameter: None for the max, else the evaluated policy's action at each
+next state.
+
+FQI holds whole episodes out (``datasets.split_by_episode``): their Bellman
+error is reported every iteration and drives early stopping, and FQE of the
+final greedy policy on them gives an off-policy value estimate.
+No ROS import here.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from msg_bridge.transitions import Transitions
+from rl_agent.algorithms.fitted_q.config import FittedQConfig
+from rl_agent.algorithms.fitted_q.datasets import DistinctStates, action_indices, episode_starts, split_by_episode
+from rl_agent.algorithms.fitted_q.qfunctions import QFunction
+from rl_agent.algorithms.fitted_q.regressors import Regressor, make_regressor
+from rl_agent.algorithms.planning import greedy
+
+__all__ = ['IterationRecord', 'FitResult', 'BackupRows', 'Backups', 'run_backups', 'fitted_q_iteration',
+           'fitted_q_evaluation']
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    iteration: int
+    train_loss: float
+    holdout_loss: float
+    holdout_relative: float
+    """held-out loss over the variance of the held-out targets: scale-free, unlike the loss,
+    which grows with Q; early stopping watches it"""
+    change: float
+    seconds: float
+
+
+@dataclass
+class FitResult:
+    q: QFunction
+    history: list[IterationRecord]
+    best_iteration: int
+    stopped: str
+    holdout: np.ndarray
+    """Mask of the held-out transitions."""
+    config: FittedQConfig
+    num_actions: int
+    extra: dict = field(default_factory=dict)
+
+    def policy(self, observation: np.ndarray) -> np.ndarray:
+        return greedy(self.q.values(observation))
+
+
+def row_max(values: np.ndarray) -> np.ndarray:
+    """Largest value of each row; column by column, which beats ``max(axis=1)`` for a few actions."""
+    return functools.reduce(np.maximum, values.T) if values.shape[1] else np.zeros(len(values))
+
+
+def _mse(error: np.ndarray) -> float:
+    return float(np.mean(error**2)) if len(error) else math.nan
+
+
+def _relative(error: np.ndarray, target: np.ndarray) -> float:
+    if not len(error):
+        return math.nan
+    spread = float(np.var(target))
+    return _mse(error) / spread if spread > 0 else _mse(error)
+
+
+@dataclass(frozen=True)
+class BackupRows:
+    """A data set laid out for the loop: rows ``[:split]`` are fitted, the rest only scored (held out)."""
+
+    states: DistinctStates
+    actions: np.ndarray
+    reward: np.ndarray
+    continuing: np.ndarray
+    """not terminated: the target bootstraps (after a truncation too)"""
+    split: int
+    num_actions: int
+
+    @classmethod
+    def of(cls, data: Transitions, split: int, num_actions: int) -> BackupRows:
+        return cls(DistinctStates.of(data), action_indices(data), data.reward, ~data.terminated, split, num_actions)
+
+
+@dataclass
+class Backups:
+    """What ``run_backups`` ends with: the Q kept, every iteration's record, and why it stopped."""
+
+    q: QFunction
+    history: list[IterationRecord]
+    best_iteration: int
+    stopped: str
+
+
+def _next_values(values: np.ndarray, rows: BackupRows, next_action: np.ndarray | None) -> np.ndarray:
+    """V_{k-1}(s') of every row: the max over actions (FQI), or the evaluated policy's action (FQE)."""
+    if next_action is None:
+        return row_max(values)[rows.states.there]
+    return values[rows.states.there, next_action]
+
+
+def run_backups(rows: BackupRows, regressor: Regressor, config: FittedQConfig, next_action: np.ndarray | None, *,
+                patience: int, progress: Callable[[IterationRecord], None] | None = None) -> Backups:
+    """Regress Q on its own backup until ``config.iterations``, ``config.tolerance`` or ``patience`` stops it.
+
+    ``train_loss`` and ``holdout_loss`` are the mean squared Bellman error of
+    Q_k against the backup of Q_{k-1}, on each part. With ``patience``, once
+    the score (relative held-out loss, else the training loss) has not
+    improved for that many iterations the best Q is kept.
+
+    :param next_action: None for FQI's max over actions; for FQE, the
+        evaluated policy's action at the next state of every row.
+    :param progress: called with each iteration's record (a progress bar).
+    """
+    split, states, actions = rows.split, rows.states, rows.actions
+    values = np.zeros((len(states.unique), rows.num_actions))  # Q_0 = 0 at every distinct state
+    q, previous = None, np.zeros(split)
+    history: list[IterationRecord] = []
+    best, best_loss, stopped = None, math.inf, 'iterations'
+    for iteration in range(1, config.iterations + 1):
+        started = time.perf_counter()
+        target = rows.reward + config.gamma * np.where(rows.continuing, _next_values(values, rows, next_action), 0.0)
+        q = regressor.fit(target[:split])
+        values = q.values(states.unique)
+        fitted = values[states.here, actions]
+        error = target - fitted
+        change = float(np.max(np.abs(fitted[:split] - previous))) if split else 0.0
+        previous = fitted[:split]
+        record = IterationRecord(iteration, _mse(error[:split]), _mse(error[split:]),
+                                 _relative(error[split:], target[split:]), change, time.perf_counter() - started)
+        history.append(record)
+        if progress is not None:
+            progress(record)
+        score = record.holdout_relative if split < len(actions) else record.train_loss
+        if score < best_loss:
+            best, best_loss = (q, iteration), score
+        if change < config.tolerance:
+            stopped = 'tolerance'
+            break
+        if patience and best is not None and iteration - best[1] >= patience:
+            q, stopped = best[0], 'patience'
+            break
+    best_iteration = best[1] if stopped == 'patience' else len(history)
+    return Backups(q, history, best_iteration, stopped)
+
+
+def fitted_q_iteration(data: Transitions, config: FittedQConfig, num_actions: int, num_states: int | None = None,
+                       progress: Callable[[IterationRecord], None] | None = None) -> FitResult:
+    """FQI: fit Q on the training episodes, validating on the held-out ones every iteration.
+
+    Stops after ``iterations``, when Q moves by less than ``tolerance``, or
+    when the relative held-out loss stalls for ``patience`` iterations (then
+    the best is kept).
+
+    :param progress: called with each iteration's record (a progress bar).
+    """
+    holdout = split_by_episode(data, config.holdout, config.seed)
+    ordered = Transitions.concatenate([data.select(~holdout), data.select(holdout)])  # training rows first
+    rows = BackupRows.of(ordered, int(np.count_nonzero(~holdout)), num_actions)
+    regressor = make_regressor(config, ordered.observation[:rows.split], rows.actions[:rows.split], num_actions,
+                               num_states)
+    run = run_backups(rows, regressor, config, None, patience=config.patience, progress=progress)
+    return FitResult(run.q, run.history, run.best_iteration, run.stopped, holdout, config, num_actions)
+
+
+def fitted_q_evaluation(data: Transitions, policy: Callable[[np.ndarray], np.ndarray], config: FittedQConfig,
+                        num_actions: int, num_states: int | None = None) -> dict[str, float]:
+    """FQE: the value of ``policy`` estimated from ``data`` alone (off-policy).
+
+    The same backups as fitted Q on every row (none held out, no patience),
+    with the max replaced by the policy's own action, Q_k(s, a) <- r + gamma *
+    Q_{k-1}(s', pi(s')); the estimate is the mean of Q(s0, pi(s0)) over the
+    episodes' first recorded states. With a state index, ``fqe/coverage`` is
+    the fraction of moves whose next state's policy action the data also
+    tried there: well below 1, the estimate extrapolates.
+    """
+    rows = BackupRows.of(data, len(data), num_actions)
+    states = rows.states
+    regressor = make_regressor(config, data.observation, rows.actions, num_actions, num_states)
+    chosen = np.asarray(policy(states.unique), dtype=np.int64)[states.there]
+    run = run_backups(rows, regressor, config, chosen, patience=0)
+    starts = episode_starts(data)
+    start_values = run.q.values(starts)[np.arange(len(starts)), policy(starts)]
+    report = {'fqe/start_value': float(start_values.mean()), 'fqe/episodes': float(len(starts)),
+              'fqe/iterations': float(len(run.history)), 'fqe/bellman_loss': run.history[-1].train_loss}
+    if num_states is not None:
+        # The estimate is only as good as the data's cover of the policy's own moves.
+        tried = np.zeros((len(states.unique), num_actions), dtype=bool)
+        tried[states.here, rows.actions] = True
+        report['fqe/coverage'] = float(np.mean(tried[states.there, chosen] | data.terminated))
+    return report

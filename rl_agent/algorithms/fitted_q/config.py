@@ -1,0 +1,41 @@
+"""The fitted-Q options, in one dataclass the offline CLI, the learner node and the tests all build.
+
+Its own module because every other part of the package reads it (the
+regressors their settings, the backup loop its stopping rules, the agent its
+exploration) and it depends on none of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from msg_bridge.config import option, validate
+
+__all__ = ['REGRESSORS', 'FittedQConfig']
+
+REGRESSORS = ('tabular', 'linear', 'extra_trees', 'neural')
+
+
+@dataclass
+class FittedQConfig:
+    regressor: str = option('tabular', 'regressor of Q(s, a)', choices=REGRESSORS)
+    gamma: float = option(0.99, 'discount factor', low=0.0, high=1.0)
+    iterations: int = option(100, 'most fitted-Q iterations', low=1, high=1_000_000)
+    tolerance: float = option(1e-6, 'stop once no fitted Q(s, a) moves by more than this', low=0.0)
+    patience: int = option(0, 'stop once the held-out loss relative to the held-out targets\' variance '
+                              'has not improved for this many iterations (0: never); the best is kept', low=0)
+    holdout: float = option(0.2, 'fraction of the episodes held out for validation', low=0.0, high=0.9)
+    seed: int = option(0, 'seed of the episode split and of the regressors', low=0)
+    trees: int = option(50, 'extra_trees: trees per action', low=1, high=10_000)
+    min_samples_leaf: int = option(2, 'extra_trees: fewest samples in a leaf', low=1)
+    degree: int = option(2, 'linear: degree of the polynomial features', low=1, high=6)
+    ridge: float = option(1e-6, 'linear: ridge penalty (relative to the sample count)', low=0.0)
+    hidden: int = option(32, 'neural: units in each of the two hidden layers', low=1, high=4096)
+    epochs: int = option(100, 'neural: training epochs per iteration (warm-started)', low=1)
+    epsilon: float = option(0.1, 'online: exploration rate of the epsilon-greedy behaviour policy',
+                            low=0.0, high=1.0)
+    refit_every: int = option(1000, 'online (learner train mode): refit on all data gathered so far every '
+                                    'this many env steps', low=1)
+
+    def __post_init__(self) -> None:
+        validate(self)

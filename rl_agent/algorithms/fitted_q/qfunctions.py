@@ -1,0 +1,200 @@
+"""Fitted Q functions as plain arrays: an exact table, a linear model, forests as flat node arrays, an MLP.
+
+Every fitted Q is the arrays ``state()`` returns, which ``q_function``
+rebuilds and evaluates in numpy, so a policy is saved with
+``rl_agent.policy_file`` (no pickle) and served by the learner node without
+scikit-learn. Trees are exported node by node rather than through skops: the
+arrays are all a forest is, and the numpy traversal reproduces scikit-learn's
+predictions (it compares float32 inputs, as scikit-learn's trees do).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from msg_bridge.errors import PolicyFileError
+from rl_agent.algorithms.fitted_q.config import REGRESSORS
+
+__all__ = [
+    'QFunction', 'TableQ', 'Standardizer', 'polynomial_powers', 'LinearQ', 'ForestQ', 'NetworkQ', 'network_inputs',
+    'q_function',
+]
+
+SMALL_BATCH = 256
+
+
+class QFunction(Protocol):
+    """A fitted Q: action values for every action of each observation row."""
+
+    kind: str
+
+    def values(self, observation: np.ndarray) -> np.ndarray:
+        """(N, A) action values of (N, D) observations."""
+        ...
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The arrays ``q_function`` rebuilds it from."""
+        ...
+
+
+class TableQ:
+    """Q[s, a] over the state index in observation column 0."""
+
+    kind = 'tabular'
+
+    def __init__(self, q_values: np.ndarray) -> None:
+        self.q_values = q_values
+
+    def values(self, observation: np.ndarray) -> np.ndarray:
+        states = observation[:, 0].astype(np.int64)
+        return self.q_values[np.clip(states, 0, len(self.q_values) - 1, out=states)]
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {'q_values': self.q_values}
+
+
+class Standardizer:
+    """Centre and scale observation columns (constant columns keep scale 1)."""
+
+    def __init__(self, mean: np.ndarray, scale: np.ndarray) -> None:
+        self.mean, self.scale = mean, scale
+
+    @classmethod
+    def fit(cls, observation: np.ndarray) -> Standardizer:
+        scale = observation.std(axis=0)
+        return cls(observation.mean(axis=0), np.where(scale > 1e-12, scale, 1.0))
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        return (observation - self.mean) / self.scale
+
+
+def polynomial_powers(size: int, degree: int) -> np.ndarray:
+    """Exponents (F, D) of every monomial up to ``degree``, the constant first."""
+    from sklearn.preprocessing import PolynomialFeatures
+
+    return PolynomialFeatures(degree).fit(np.zeros((1, size))).powers_.astype(np.int64)
+
+
+class LinearQ:
+    """Q(s, .) = phi(s) @ W with polynomial features phi of the standardized observation."""
+
+    kind = 'linear'
+
+    def __init__(self, weights: np.ndarray, powers: np.ndarray, standardize: Standardizer) -> None:
+        self.weights, self.powers, self.standardize = weights, powers, standardize
+
+    def features(self, observation: np.ndarray) -> np.ndarray:
+        scaled = self.standardize(observation)
+        return np.prod(scaled[:, None, :] ** self.powers[None], axis=2)
+
+    def values(self, observation: np.ndarray) -> np.ndarray:
+        return self.features(observation) @ self.weights
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {'weights': self.weights, 'powers': self.powers,
+                'mean': self.standardize.mean, 'scale': self.standardize.scale}
+
+
+class ForestQ:
+    """One forest of regression trees per action, its nodes in flat arrays.
+
+    ``roots[a, t]`` is the root node of tree t of action a; a node is a leaf
+    when ``left`` is -1. Inputs are compared as float32, as scikit-learn does.
+    """
+
+    kind = 'extra_trees'
+
+    def __init__(self, arrays: dict[str, np.ndarray], predict: Callable | None = None) -> None:
+        self.arrays = arrays
+        self._predict = predict  # scikit-learn's own, faster, while training
+
+    def values(self, observation: np.ndarray) -> np.ndarray:
+        # scikit-learn is faster on a data set, numpy on the few rows of one env step.
+        if self._predict is not None and len(observation) > SMALL_BATCH:
+            return self._predict(observation)
+        return self.traverse(observation)
+
+    def traverse(self, observation: np.ndarray) -> np.ndarray:
+        arrays = self.arrays
+        left, right, feature = arrays['left'], arrays['right'], arrays['feature']
+        threshold, leaf_value, roots = arrays['threshold'], arrays['leaf_value'], arrays['roots']
+        inputs = observation.astype(np.float32)
+        rows = np.arange(len(observation))[:, None, None]
+        node = np.broadcast_to(roots, (len(observation), *roots.shape)).copy()
+        while True:
+            inner = left[node] >= 0
+            if not inner.any():
+                break
+            go_left = inputs[rows, feature[node]] <= threshold[node]
+            node = np.where(inner, np.where(go_left, left[node], right[node]), node)
+        return leaf_value[node].mean(axis=2)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return self.arrays
+
+
+class NetworkQ:
+    """A multilayer perceptron (ReLU) from (standardized observation, one-hot action) to Q."""
+
+    kind = 'neural'
+
+    def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray], standardize: Standardizer,
+                 num_actions: int) -> None:
+        self.weights, self.biases = weights, biases
+        self.standardize, self.num_actions = standardize, num_actions
+
+    def values(self, observation: np.ndarray) -> np.ndarray:
+        return network_inputs_values(self, observation)
+
+    def forward(self, inputs: np.ndarray) -> np.ndarray:
+        hidden = inputs
+        for weight, bias in zip(self.weights[:-1], self.biases[:-1]):
+            hidden = np.maximum(hidden @ weight + bias, 0.0)
+        return (hidden @ self.weights[-1] + self.biases[-1])[:, 0]
+
+    def state(self) -> dict[str, np.ndarray]:
+        arrays = {'mean': self.standardize.mean, 'scale': self.standardize.scale,
+                  'num_actions': np.array(self.num_actions)}
+        for layer, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            arrays[f'weight_{layer}'], arrays[f'bias_{layer}'] = weight, bias
+        return arrays
+
+
+def network_inputs(standardize: Standardizer, observation: np.ndarray, action: np.ndarray,
+                   num_actions: int) -> np.ndarray:
+    return np.hstack([standardize(observation), np.eye(num_actions)[action]])
+
+
+def network_inputs_values(network: NetworkQ, observation: np.ndarray) -> np.ndarray:
+    """Q of every action: the network runs on N x A rows, one per (observation, action)."""
+    count, actions = len(observation), network.num_actions
+    repeated = np.repeat(observation, actions, axis=0)
+    every = np.tile(np.arange(actions), count)
+    inputs = network_inputs(network.standardize, repeated, every, actions)
+    return network.forward(inputs).reshape(count, actions)
+
+
+def q_function(kind: str, arrays: dict[str, np.ndarray]) -> QFunction:
+    """Rebuild a saved Q function from its arrays.
+
+    :raises PolicyFileError: for an unknown kind or missing arrays.
+    """
+    try:
+        if kind == 'tabular':
+            return TableQ(arrays['q_values'].astype(np.float64))
+        if kind == 'linear':
+            return LinearQ(arrays['weights'], arrays['powers'], Standardizer(arrays['mean'], arrays['scale']))
+        if kind == 'extra_trees':
+            names = ('left', 'right', 'feature', 'threshold', 'leaf_value', 'roots')
+            return ForestQ({name: arrays[name] for name in names})
+        if kind == 'neural':
+            layers = sum(1 for name in arrays if name.startswith('weight_'))
+            return NetworkQ([arrays[f'weight_{i}'] for i in range(layers)],
+                            [arrays[f'bias_{i}'] for i in range(layers)],
+                            Standardizer(arrays['mean'], arrays['scale']), int(arrays['num_actions']))
+    except KeyError as error:
+        raise PolicyFileError(f'{kind} Q function: array {error.args[0]!r} is missing') from None
+    raise PolicyFileError(f'regressor {kind!r}: unknown, expected one of {", ".join(REGRESSORS)}')
