@@ -25,7 +25,7 @@ from msg_bridge.codec import step_array
 from msg_bridge.contract import ActionBatch, EnvInfo
 from msg_bridge.errors import InvalidMessage, PolicyFileError, RlError
 from msg_bridge.transitions import TransitionBuilder
-from rl_agent.algorithms import Agent, algorithm_entry
+from rl_agent.algorithms import Agent, algorithm_entry, build_agent
 from rl_agent.algorithms.planning import evaluate_policy, start_value, value_iteration
 from rl_agent.episode_stats import EpisodeStats
 from rl_agent.policy_file import load_arrays, restore
@@ -124,7 +124,7 @@ def _load(path: str) -> tuple[Agent, BatchEnv, dict]:
         config = entry.config(**metadata.get('config', {}))
     except TypeError as error:
         raise PolicyFileError(f'{path}: config does not fit {metadata["algorithm"]!r} ({error})') from None
-    agent = entry.build(info, config)
+    agent = build_agent(metadata['algorithm'], info, config)
     restore(agent, path, metadata['algorithm'])
     env = make_env(info.env, info.num_envs, info.max_episode_steps, info.options)
     return agent, env, metadata

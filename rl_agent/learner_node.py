@@ -41,7 +41,7 @@ from msg_bridge.topics import (
     latched_qos,
     stream_qos,
 )
-from rl_agent.algorithms import ALGORITHMS, algorithm_entry
+from rl_agent.algorithms import ALGORITHMS, ReplayLearner, algorithm_entry
 from rl_agent.learner_session import LearnerSession, SessionPlan
 from rl_agent.policy_file import load_arrays
 from rl_agent.replay_client import ReplayClient, max_batch_size
@@ -86,12 +86,15 @@ class LearnerNode(Node):
         if config.mode == 'eval':
             load_arrays(config.policy_path)  # a missing or broken file is one line now, not after env_info
         entry = algorithm_entry(config.algorithm)
+        if config.replay and config.mode == 'train' and not entry.offers(ReplayLearner):
+            replayers = ' and '.join(name for name, other in ALGORITHMS.items() if other.offers(ReplayLearner))
+            raise ConfigError(f'parameter replay = true: algorithm {config.algorithm!r} does not learn from '
+                              f'replayed mini-batches ({replayers} do)')
         algorithm_config = declare_config(self, entry.config)
         logger = self.get_logger()
         plan = SessionPlan(config.algorithm, config.mode == 'train', config.policy_path, config.max_steps,
                            config.checkpoint_every, config.resume, config.log_every)
-        self.session = LearnerSession(plan, lambda info: entry.build(info, algorithm_config),
-                                      logger.info, logger.error)
+        self.session = LearnerSession(plan, algorithm_config, logger.info, logger.error)
         self.early_step: Float64MultiArray | None = None
         self.failure: Exception | None = None
         self.held: OrderedDict[float, tuple[Float64MultiArray, RowFaults]] = OrderedDict()  # by first env index
@@ -131,10 +134,6 @@ class LearnerNode(Node):
             self.failure = error  # run_node ends the run with this one line, exit status 2
             return
         if first and self.replay is not None:
-            if not hasattr(self.session.agent, 'gradient_step'):
-                self.failure = ConfigError(f'parameter replay = true: algorithm {self.config.algorithm!r} does not '
-                                           'learn from replayed mini-batches (q_learning and q_approx do)')
-                return
             if self.config.replay_batch_size > max_batch_size(info):
                 self.failure = ConfigError(f'parameter replay_batch_size = {self.config.replay_batch_size}: '
                                            f'the replay node answers at most {max_batch_size(info)} rows of '

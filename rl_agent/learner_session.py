@@ -24,6 +24,7 @@ import numpy as np
 from msg_bridge.contract import ActionBatch, EnvInfo, EnvRanges, GroundTruthBatch, StepBatch
 from msg_bridge.outputs import describe_write_error, is_disk_error
 from msg_bridge.transitions import TransitionBuilder, Transitions
+from rl_agent.algorithms import Agent, Explores, algorithm_entry, build_agent, policy_metadata
 from rl_agent.episode_stats import EpisodeStats
 from rl_agent.policy_file import policy_exists, restore, save_arrays
 
@@ -69,23 +70,24 @@ class RegretSums:
 
 
 class LearnerSession:
-    """:param build_agent: builds the algorithm for an env description (the registry entry's builder).
+    """:param config: the config of the plan's algorithm; the first env description builds the agent from it.
     :param log: where progress lines and notices go.
     :param warn: where a failed save (once per distinct error) and an env of another problem are reported.
     :param clock: monotonic seconds, injected so tests need no sleeping.
     """
 
-    def __init__(self, plan: SessionPlan, build_agent: Callable[[EnvInfo], object],
+    def __init__(self, plan: SessionPlan, config: object,
                  log: Callable[[str], object], warn: Callable[[str], object],
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.plan = plan
-        self.build_agent = build_agent
+        self.entry = algorithm_entry(plan.algorithm)
+        self.config = config
         self.log = log
         self.warn = warn
         self.clock = clock
         self.info: EnvInfo | None = None
         self.envs = EnvRanges()
-        self.agent = None
+        self.agent: Agent | None = None
         self.builder: TransitionBuilder | None = None
         self.stats = EpisodeStats()
         self.saves = SaveState()
@@ -107,7 +109,7 @@ class LearnerSession:
             elif self.envs.add(info):
                 self.log(f'learning from envs {self.envs} now')
             return
-        self.agent = self.build_agent(info)
+        self.agent = build_agent(self.plan.algorithm, info, self.config)
         if not self.plan.train:
             restore(self.agent, self.plan.policy_path, self.plan.algorithm)
             self.log(f'loaded {self.plan.policy_path}')
@@ -121,8 +123,7 @@ class LearnerSession:
     def _resume(self) -> None:
         """Go on from the last checkpoint: the arrays, the exploration schedule and the step count."""
         metadata = restore(self.agent, self.plan.policy_path, self.plan.algorithm)
-        if hasattr(self.agent, 'steps'):
-            self.agent.steps = int(metadata.get('steps', 0))
+        self.agent.steps = int(metadata.get('steps', 0))
         self.stats.steps = self.saves.saved_at = int(metadata.get('env_steps', 0))
         self.stats.episodes = int(metadata.get('episodes', 0))
         self.log(f'resumed from {self.plan.policy_path} at {self.stats.steps} steps')
@@ -209,8 +210,8 @@ class LearnerSession:
 
     def _metadata(self) -> dict:
         return {
-            **self.agent.metadata(), 'env': self.info.__dict__, 'episodes': self.stats.episodes,
-            'env_steps': self.stats.steps, 'wall_seconds': self.clock() - self.started,
+            **policy_metadata(self.plan.algorithm, self.agent), 'env': self.info.__dict__,
+            'episodes': self.stats.episodes, 'env_steps': self.stats.steps, 'wall_seconds': self.clock() - self.started,
             'train_seconds': self.seconds_since_first_step(), 'recent_mean_return': self.stats.recent_mean(),
         }
 
@@ -219,11 +220,13 @@ class LearnerSession:
 
     def log_progress(self) -> None:
         elapsed = max(self.seconds_since_first_step(), 1e-9)
-        metrics = self.agent.metadata() if self.agent else {}
-        self.log(f'episodes={self.stats.episodes} steps={self.stats.steps} '
-                 f'mean_return={self.stats.recent_mean():.4g} sps={self.stats.steps / elapsed:.0f}'
-                 + (f' epsilon={getattr(self.agent, "epsilon", 0.0):.3f} updates={metrics.get("steps", 0)}'
-                    if self.plan.train else ''))
+        line = (f'episodes={self.stats.episodes} steps={self.stats.steps} '
+                f'mean_return={self.stats.recent_mean():.4g} sps={self.stats.steps / elapsed:.0f}')
+        if self.plan.train and self.agent is not None:
+            if self.entry.offers(Explores):
+                line += f' epsilon={self.agent.epsilon:.3f}'
+            line += f' updates={self.agent.steps}'
+        self.log(line)
         if self.regret.pulls and self.info is not None:
             envs = self.info.num_envs
             self.log(f'ground truth: pulls={self.regret.pulls} cumulative_regret={self.regret.total:.6g} '

@@ -10,7 +10,7 @@ import pytest
 from msg_bridge.codec import EnvInfo, GroundTruthBatch, decode_ground_truth, encode_ground_truth
 from msg_bridge.errors import ConfigError, InvalidMessage
 from msg_bridge.transitions import Transitions
-from rl_agent.algorithms import ALGORITHMS
+from rl_agent.algorithms import ALGORITHMS, policy_metadata
 from rl_agent.algorithms.bandits import LinUcb, LinUcbConfig, play
 from rl_agent.policy_file import load_arrays, restore, save_arrays
 from rl_env_sim.envs import make_env
@@ -120,7 +120,7 @@ def test_bandit_agent_state_round_trips_through_a_policy_file(tmp_path):
     entry = ALGORITHMS['ucb1']
     agent = entry.build(info_of(env), entry.config())
     play(env, agent, 50, seed=3)
-    save_arrays(tmp_path / 'ucb', agent.state(), agent.metadata())
+    save_arrays(tmp_path / 'ucb', agent.state(), policy_metadata('ucb1', agent))
     fresh = entry.build(info_of(env), entry.config())
     restore(fresh, tmp_path / 'ucb', 'ucb1')
     np.testing.assert_array_equal(fresh.means(fresh.rows(None, 4)), agent.means(agent.rows(None, 4)))
@@ -138,7 +138,7 @@ def test_linucb_restored_from_a_policy_file_acts_like_the_saved_one(tmp_path):
     entry = ALGORITHMS['linucb']
     agent = entry.build(info_of(env), entry.config())
     play(env, agent, 60, seed=2)
-    save_arrays(tmp_path / 'linucb', agent.state(), agent.metadata())
+    save_arrays(tmp_path / 'linucb', agent.state(), policy_metadata('linucb', agent))
     fresh = entry.build(info_of(env), entry.config())
     restore(fresh, tmp_path / 'linucb', 'linucb')
     np.testing.assert_allclose(fresh.theta, agent.theta, atol=1e-12)
@@ -286,7 +286,7 @@ def test_bandit_state_of_two_env_nodes_round_trips_in_any_arrival_order(tmp_path
     for envs in (second, first, second[::-1]):  # the second node is heard first
         agent.update(moves_of(envs, np.zeros((4, 1)), envs % 3, np.ones(4), envs))
     assert agent.slots.env_index.tolist() == second.tolist() + first.tolist()
-    save_arrays(tmp_path / 'ucb', agent.state(), agent.metadata())
+    save_arrays(tmp_path / 'ucb', agent.state(), policy_metadata('ucb1', agent))
     other = entry.build(info, entry.config())
     restore(other, tmp_path / 'ucb', 'ucb1')
     everyone = np.concatenate([first, second])

@@ -62,7 +62,7 @@ def test_builder_huge_env_indices_allocate_by_envs_seen():
 def session(plan: SessionPlan, clock=lambda: 0.0, log=None) -> LearnerSession:
     entry = algorithm_entry(plan.algorithm)
     lines = log if log is not None else []
-    return LearnerSession(plan, lambda info: entry.build(info, entry.config()), lines.append, lines.append, clock)
+    return LearnerSession(plan, entry.config(), lines.append, lines.append, clock)
 
 
 def closed_loop(learner: LearnerSession, info: EnvInfo, steps: int, seed: int = 0) -> None:

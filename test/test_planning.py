@@ -11,6 +11,7 @@ import pytest
 
 from msg_bridge.codec import EnvInfo
 from rl_agent import evaluation
+from rl_agent.algorithms import policy_metadata
 from rl_agent.algorithms.model_based import ModelBased, ModelBasedConfig
 from rl_agent.algorithms.planning import expectimax, greedy, value_iteration
 from rl_agent.evaluation import evaluate, run_loop
@@ -127,7 +128,7 @@ def test_evaluation_cli_reports_a_saved_policy(tmp_path, capsys):
     run_loop(agent, env, steps=20_000, seed=5)
     info = EnvInfo(env='FrozenLake-v1', num_envs=16, observation_size=1, num_actions=4, num_states=16,
                    max_episode_steps=100)
-    save_arrays(tmp_path / 'policy', agent.state(), {**agent.metadata(), 'env': asdict(info)})
+    save_arrays(tmp_path / 'policy', agent.state(), {**policy_metadata('model_based', agent), 'env': asdict(info)})
     assert evaluation.main([str(tmp_path / 'policy')]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report['method'] == 'exact' and report['algorithm'] == 'model_based'

@@ -19,7 +19,7 @@ import pytest
 from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import PolicyFileError
 from rl_agent import evaluation
-from rl_agent.algorithms import ALGORITHMS
+from rl_agent.algorithms import ALGORITHMS, AlgorithmEntry, Explores, ReplayLearner, build_agent, policy_metadata
 from rl_agent.algorithms.fitted_q import FittedQAgent, FittedQConfig
 from rl_agent.evaluation import run_loop
 from rl_agent.policy_file import MAX_METADATA_BYTES, MAX_POLICY_BYTES, load_arrays, restore, save_arrays
@@ -55,11 +55,28 @@ def fresh(algorithm: str, env):
 @pytest.mark.parametrize('algorithm', sorted(ALGORITHMS))
 def test_policy_file_of_every_algorithm_loads_back_and_acts_the_same(tmp_path, algorithm):
     agent, env = trained(algorithm)
-    save_arrays(tmp_path / 'policy', agent.state(), agent.metadata())
+    save_arrays(tmp_path / 'policy', agent.state(), policy_metadata(algorithm, agent))
     other = fresh(algorithm, env)
     restore(other, tmp_path / 'policy', algorithm)
     observation = env.reset(seed=5)
     np.testing.assert_array_equal(other.act(observation, explore=False), agent.act(observation, explore=False))
+
+
+@pytest.mark.parametrize('algorithm', sorted(ALGORITHMS))
+def test_every_agent_offers_exactly_the_faces_its_registry_entry_declares(algorithm):
+    env = make_env(ENVS[algorithm], 2)
+    entry = ALGORITHMS[algorithm]
+    agent = build_agent(algorithm, info_of(env), entry.config(**CONFIG.get(algorithm, {})))
+    for feature in (ReplayLearner, Explores):
+        assert entry.offers(feature) == isinstance(agent, feature), feature.__name__
+
+
+def test_an_entry_declaring_a_face_its_agent_lacks_is_refused_when_built(monkeypatch):
+    ucb1 = ALGORITHMS['ucb1']
+    replayed = AlgorithmEntry(ucb1.config, ucb1.build, frozenset({ReplayLearner}))
+    monkeypatch.setitem(ALGORITHMS, 'ucb1_replayed', replayed)
+    with pytest.raises(TypeError, match=r"algorithm 'ucb1_replayed' declares ReplayLearner"):
+        build_agent('ucb1_replayed', info_of(make_env('bernoulli_bandit', 2)), ucb1.config())
 
 
 def saved(tmp_path, algorithm: str, **changes) -> tuple:
@@ -71,7 +88,7 @@ def saved(tmp_path, algorithm: str, **changes) -> tuple:
             del arrays[name]
         else:
             arrays[name] = value
-    save_arrays(tmp_path / 'policy', arrays, agent.metadata())
+    save_arrays(tmp_path / 'policy', arrays, policy_metadata(algorithm, agent))
     return tmp_path / 'policy', env
 
 
@@ -191,7 +208,7 @@ class Unpickled:
 ])
 def test_malformed_metadata_is_refused(tmp_path, document, match):
     agent, _ = trained('q_learning', steps=20)
-    save_arrays(tmp_path / 'policy', agent.state(), agent.metadata())
+    save_arrays(tmp_path / 'policy', agent.state(), policy_metadata('q_learning', agent))
     (tmp_path / 'policy.json').write_text(document)
     with pytest.raises(PolicyFileError, match=match):
         load_arrays(tmp_path / 'policy')
@@ -235,7 +252,8 @@ def test_evaluation_of_a_bad_policy_file_is_one_line_and_exit_2(tmp_path, capsys
     agent, env = trained('q_learning', steps=50)
     table = agent.state()['q_values'].copy()
     table[0, 0] = np.nan
-    save_arrays(tmp_path / 'policy', {'q_values': table}, {**agent.metadata(), 'env': info_of(env).__dict__})
+    metadata = {**policy_metadata('q_learning', agent), 'env': info_of(env).__dict__}
+    save_arrays(tmp_path / 'policy', {'q_values': table}, metadata)
     assert evaluation.main([str(tmp_path / 'policy')]) == 2
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 1 and "array 'q_values' holds 1 non-finite entries" in errors[0], errors
@@ -245,7 +263,7 @@ def test_the_learner_refuses_a_nan_policy_in_one_line(launch, tmp_path):
     agent, env = trained('q_learning', steps=50)
     table = agent.state()['q_values'].copy()
     table[:] = np.nan
-    save_arrays(tmp_path / 'policy', {'q_values': table}, agent.metadata())
+    save_arrays(tmp_path / 'policy', {'q_values': table}, policy_metadata('q_learning', agent))
     launch('env_sim', {'env': 'hallway'})
     learner = launch('learner', {'mode': 'eval', 'policy_path': str(tmp_path / 'policy')})
     learner.process.wait(timeout=30)

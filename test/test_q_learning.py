@@ -11,6 +11,7 @@ from msg_bridge.codec import StepBatch, step_array
 from msg_bridge.config import option, validate
 from msg_bridge.errors import ConfigError, PolicyFileError
 from msg_bridge.transitions import TransitionBuilder, Transitions, pair_rows
+from rl_agent.algorithms import policy_metadata
 from rl_agent.algorithms.planning import evaluate_policy, greedy, start_value, value_iteration
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig, epsilon_greedy
 from rl_agent.policy_file import load_arrays, restore, save_arrays
@@ -115,7 +116,7 @@ def test_value_iteration_matches_a_direct_solve_on_the_hallway():
 def test_policy_file_round_trip_and_refusals(tmp_path):
     agent = QLearning(4, 2, QLearningConfig())
     agent.q_values[:] = np.arange(8).reshape(4, 2)
-    save_arrays(tmp_path / 'q', agent.state(), agent.metadata())
+    save_arrays(tmp_path / 'q', agent.state(), policy_metadata('q_learning', agent))
     other = QLearning(4, 2, QLearningConfig())
     restore(other, tmp_path / 'q', 'q_learning')
     np.testing.assert_array_equal(other.q_values, agent.q_values)

@@ -6,14 +6,19 @@ algorithm that keeps state per env keys it by env index, never by row
 order), ``update(transitions)`` learns and returns flat metrics,
 ``state()`` / ``load_state(arrays)`` give and take the arrays that a policy
 file stores. ``ALGORITHMS`` maps the ``algorithm`` parameter to the
-config class and a builder taking the env description.
+config class, a builder taking the env description and the optional faces
+the agent offers beyond that (``ReplayLearner``: learns from replayed
+mini-batches; ``Explores``: an exploration rate that changes as it learns).
+They are declared in the entry and checked once by ``build_agent``, so the
+learner asks the entry, never the object. The registry key is the one name of
+an algorithm: whoever saves a policy writes it (``policy_metadata``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -27,12 +32,17 @@ from rl_agent.algorithms.model_based import ModelBased, ModelBasedConfig
 from rl_agent.algorithms.policy_search import PolicySearchConfig, build_policy_search
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig
 
-__all__ = ['Agent', 'AlgorithmEntry', 'ALGORITHMS', 'algorithm_entry']
+__all__ = [
+    'Agent', 'ReplayLearner', 'Explores', 'AlgorithmEntry', 'ALGORITHMS', 'algorithm_entry', 'build_agent',
+    'policy_metadata',
+]
 
 
 class Agent(Protocol):
     per_env_arrays: tuple[str, ...]
     """State arrays with one row per env seen, in the order of the env indices in ``state()['env_index']``."""
+    steps: int
+    """env steps learned from; a resumed run sets it from the checkpoint"""
 
     def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         """One action per observation row; row i is env ``env_index[i]`` (None: envs 0 .. N-1 in row order)."""
@@ -44,13 +54,35 @@ class Agent(Protocol):
 
     def load_state(self, arrays: dict[str, np.ndarray]) -> None: ...
 
-    def metadata(self) -> dict: ...
+    def metadata(self) -> dict:
+        """Steps, config and what else a policy file keeps beside the arrays (not the algorithm's name)."""
+        ...
+
+
+@runtime_checkable
+class ReplayLearner(Protocol):
+    """An agent that also learns from replayed mini-batches (the learner's ``replay`` parameter)."""
+
+    def gradient_step(self, batch: Transitions) -> Any: ...
+
+
+@runtime_checkable
+class Explores(Protocol):
+    """An agent with an exploration rate that changes as it learns (logged; resumed through ``steps``)."""
+
+    @property
+    def epsilon(self) -> float: ...
 
 
 @dataclass(frozen=True)
 class AlgorithmEntry:
     config: type
     build: Callable[[EnvInfo, Any], Agent]
+    features: frozenset[type] = frozenset()
+    """the optional faces its agents offer: ``ReplayLearner``, ``Explores``"""
+
+    def offers(self, feature: type) -> bool:
+        return feature in self.features
 
 
 MAX_TABLE_ENTRIES = 1 << 27
@@ -80,11 +112,13 @@ def _fitted_q(info: EnvInfo, config: FittedQConfig) -> FittedQAgent:
 
 ALGORITHMS: dict[str, AlgorithmEntry] = {
     'q_learning': AlgorithmEntry(
-        QLearningConfig, lambda info, config: QLearning(*_tabular(info, 'q_learning'), config)
+        QLearningConfig, lambda info, config: QLearning(*_tabular(info, 'q_learning'), config),
+        frozenset({ReplayLearner, Explores}),
     ),
     # Counts-based model with the Laplace correction, planned by value iteration or expectimax.
     'model_based': AlgorithmEntry(
-        ModelBasedConfig, lambda info, config: ModelBased(*_tabular(info, 'model_based'), config)
+        ModelBasedConfig, lambda info, config: ModelBased(*_tabular(info, 'model_based'), config),
+        frozenset({Explores}),
     ),
     # Softmax over linear features; the estimator parameter picks REINFORCE or finite differences.
     'policy_search': AlgorithmEntry(PolicySearchConfig, build_policy_search),
@@ -94,9 +128,9 @@ ALGORITHMS: dict[str, AlgorithmEntry] = {
     'thompson': AlgorithmEntry(bandits.ThompsonConfig, bandits.build_thompson),
     'linucb': AlgorithmEntry(bandits.LinUcbConfig, bandits.build_linucb),
     # Fitted Q iteration: serves a policy `fitted_q train` saved, or refits online on all data.
-    'fitted_q': AlgorithmEntry(FittedQConfig, _fitted_q),
+    'fitted_q': AlgorithmEntry(FittedQConfig, _fitted_q, frozenset({Explores})),
     # Q over features (one-hot, scaled, polynomial, tiles) by a numpy MLP, with replay and a target net.
-    'q_approx': AlgorithmEntry(QApproxConfig, build_q_approx),
+    'q_approx': AlgorithmEntry(QApproxConfig, build_q_approx, frozenset({ReplayLearner, Explores})),
 }
 
 
@@ -104,3 +138,22 @@ def algorithm_entry(name: str) -> AlgorithmEntry:
     if name not in ALGORITHMS:
         raise ConfigError(f'parameter algorithm = {name!r}: must be one of {", ".join(sorted(ALGORITHMS))}')
     return ALGORITHMS[name]
+
+
+def build_agent(name: str, info: EnvInfo, config: Any) -> Agent:
+    """The agent of registry entry ``name`` for this env, checked to offer the faces its entry declares.
+
+    :raises ConfigError: an unknown name, or an env the algorithm cannot serve.
+    :raises TypeError: an entry that declares a face its agent lacks (a bug of the entry, not of the input).
+    """
+    entry = algorithm_entry(name)
+    agent = entry.build(info, config)
+    missing = [feature.__name__ for feature in entry.features if not isinstance(agent, feature)]
+    if missing:
+        raise TypeError(f'algorithm {name!r} declares {", ".join(sorted(missing))} but its agent does not offer it')
+    return agent
+
+
+def policy_metadata(name: str, agent: Agent) -> dict:
+    """What a policy file of ``agent`` keeps beside its arrays: the agent's own metadata and its registry name."""
+    return {**agent.metadata(), 'algorithm': name}

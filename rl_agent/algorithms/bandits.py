@@ -101,7 +101,6 @@ def _greedy(scores: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 class _ArmStatistics:
     """Pull counts and reward sums per env and arm: all that a context-free strategy needs."""
 
-    algorithm = ''
     per_env_arrays: tuple[str, ...] = ('counts', 'sums')
 
     def __init__(self, num_arms: int, config, seed: int) -> None:
@@ -153,13 +152,11 @@ class _ArmStatistics:
         self.sums = arrays['sums'].astype(np.float64)
 
     def metadata(self) -> dict:
-        return {'algorithm': self.algorithm, 'steps': self.steps, 'config': dataclasses.asdict(self.config)}
+        return {'steps': self.steps, 'config': dataclasses.asdict(self.config)}
 
 
 class EpsilonGreedy(_ArmStatistics):
     """Sample-average estimates, a uniformly random arm with probability epsilon."""
-
-    algorithm = 'epsilon_greedy'
 
     def act(self, observation: np.ndarray, explore: bool = True, env_index: np.ndarray | None = None) -> np.ndarray:
         epsilon = self.config.epsilon if explore else 0.0
@@ -169,8 +166,6 @@ class EpsilonGreedy(_ArmStatistics):
 
 class Ucb1(_ArmStatistics):
     """UCB1 (Auer, Cesa-Bianchi and Fischer 2002): every arm once, then mean + c sqrt(2 ln t / n)."""
-
-    algorithm = 'ucb1'
 
     def _scores(self, rows: np.ndarray) -> np.ndarray:
         counts = self.counts[rows]
@@ -187,8 +182,6 @@ class ThompsonSampling(_ArmStatistics):
     conjugate normal posterior of the arm mean under a normal prior and a
     known noise level, the right model for the Gaussian testbed.
     """
-
-    algorithm = 'thompson'
 
     def __init__(self, num_arms: int, config: ThompsonConfig, posterior: str) -> None:
         super().__init__(num_arms, config, config.seed)
@@ -226,7 +219,6 @@ class LinUcb:
     broadcast sums, and a three-operand einsum, several times over.
     """
 
-    algorithm = 'linucb'
     per_env_arrays: tuple[str, ...] = ('a_inverse', 'b', 'counts')
 
     def __init__(self, num_arms: int, observation_size: int, config: LinUcbConfig) -> None:
@@ -302,7 +294,7 @@ class LinUcb:
         self.theta = np.einsum('nkfg,nkg->nkf', self.a_inverse, self.b)
 
     def metadata(self) -> dict:
-        return {'algorithm': self.algorithm, 'steps': self.steps, 'config': dataclasses.asdict(self.config)}
+        return {'steps': self.steps, 'config': dataclasses.asdict(self.config)}
 
 
 def _arms(info: EnvInfo, algorithm: str) -> int:

@@ -186,7 +186,7 @@ class QApprox:
         self.target.copy_from(self.network)
 
     def metadata(self) -> dict:
-        return {'algorithm': 'q_approx', 'steps': self.steps, 'updates': self.updates,
+        return {'steps': self.steps, 'updates': self.updates,
                 'config': dataclasses.asdict(self.config)}
 
 

@@ -157,5 +157,5 @@ class ModelBased:
         self._plan()
 
     def metadata(self) -> dict:
-        return {'algorithm': 'model_based', 'steps': self.steps, 'plans': self.plans,
+        return {'steps': self.steps, 'plans': self.plans,
                 'config': dataclasses.asdict(self.config)}

@@ -258,7 +258,7 @@ class PolicySearch:
         self.baseline = arrays['baseline'].astype(np.float64)
 
     def metadata(self) -> dict:
-        return {'algorithm': 'policy_search', 'steps': self.steps, 'updates': self.updates,
+        return {'steps': self.steps, 'updates': self.updates,
                 'config': dataclasses.asdict(self.config)}
 
 

@@ -113,4 +113,4 @@ class QLearning:
         self.q_values = arrays['q_values'].astype(np.float64)
 
     def metadata(self) -> dict:
-        return {'algorithm': 'q_learning', 'steps': self.steps, 'config': dataclasses.asdict(self.config)}
+        return {'steps': self.steps, 'config': dataclasses.asdict(self.config)}
