@@ -10,7 +10,7 @@ EXECUTABLES = {
     'recorder': 'msg_bridge.bags.recorder_node:main',
     'player': 'msg_bridge.bags.player_node:main',
     'bag': 'msg_bridge.bags.cli:main',
-    'fitted_q': 'rl_agent.fitted_q:main',
+    'fitted_q': 'rl_agent.fitted_q_cli:main',
     'robot_sim': 'rl_env_sim.robot_sim:main',
     'spec_bridge': 'msg_bridge.spec_bridge_node:main',
 }

@@ -21,8 +21,8 @@ from pathlib import Path
 from msg_bridge.bags.cli import format_info
 from rl_agent.algorithms.fitted_q import FittedQConfig
 from rl_agent.algorithms.planning import evaluate_policy, greedy, start_value, value_iteration
-from rl_agent.fitted_q import load_dataset
-from rl_agent.fitted_q import train as fit_bag
+from rl_agent.fitted_q_cli import load_dataset
+from rl_agent.fitted_q_cli import train as fit_bag
 from rl_agent.policy_file import load_arrays
 from rl_agent.processes import NodeProcess, local_ros_environment
 from rl_env_sim.envs import make_env

@@ -110,7 +110,7 @@ BOMBS = {
 
 def _one_line_error(bag, spec, tmp_path, message: str, starts: str) -> None:
     """``fitted_q train --spec`` exits 2 with one line that matches, bounded, and writes nothing."""
-    result = run_command([sys.executable, '-m', 'rl_agent.fitted_q', 'train', str(bag), '--spec', str(spec),
+    result = run_command([sys.executable, '-m', 'rl_agent.fitted_q_cli', 'train', str(bag), '--spec', str(spec),
                           '--out', str(tmp_path / 'out'), '--no-progress'], timeout=SECONDS)
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 2, result
@@ -163,7 +163,7 @@ def test_bad_spec_a_period_the_bag_supports_still_trains(robot_bag, tmp_path):
     """The bound is not a blanket refusal: 8 samples per odometry message are fine."""
     spec = tmp_path / 'spec.yaml'
     spec.write_text(yaml.safe_dump(_spec(sampling={'period': 0.0025})))
-    result = run_command([sys.executable, '-m', 'rl_agent.fitted_q', 'train', str(robot_bag), '--spec', str(spec),
+    result = run_command([sys.executable, '-m', 'rl_agent.fitted_q_cli', 'train', str(robot_bag), '--spec', str(spec),
                           '--out', str(tmp_path / 'out'), '--regressor', 'linear', '--iterations', '2',
                           '--holdout', '0', '--no-progress'], timeout=60.0)
     assert result.returncode == 0, result.stderr[-2000:]

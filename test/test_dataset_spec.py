@@ -293,8 +293,8 @@ def test_dataset_spec_fast_path_matches_mcap_ros2_on_changing_layouts(tmp_path):
 
 
 def test_fitted_q_train_spec_trains_on_a_robot_bag(robot_bag, tmp_path, capsys):
-    from rl_agent.fitted_q import load_policy
-    from rl_agent.fitted_q import main as fitted_q
+    from rl_agent.fitted_q_cli import load_policy
+    from rl_agent.fitted_q_cli import main as fitted_q
 
     spec = tmp_path / 'spec.yaml'
     spec.write_text(yaml.safe_dump(_spec(observation=['/odom.pose.pose.position.x', '/arr.data[0:2]'])))

@@ -20,7 +20,7 @@ from msg_bridge import bags as bag
 from msg_bridge.bags.schema import encode_float64_multiarray, encode_string
 from msg_bridge.codec import EnvInfo, step_columns_label
 from rl_agent.algorithms.fitted_q import collect_rows
-from rl_agent.fitted_q import load_policy, main
+from rl_agent.fitted_q_cli import load_policy, main
 from rl_env_sim.envs import make_env
 
 STEP_TYPE = 'std_msgs/msg/Float64MultiArray'

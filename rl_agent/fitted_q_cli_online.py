@@ -16,7 +16,7 @@ import numpy as np
 from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import RlError
 from rl_agent.algorithms.fitted_q import FittedQConfig
-from rl_agent.fitted_q import load_dataset, load_policy, sim_evaluation, train
+from rl_agent.fitted_q_cli import load_dataset, load_policy, sim_evaluation, train
 
 __all__ = ['online']
 

@@ -7,7 +7,7 @@ progress bar, validates on the held-out ones, and writes to DIR the policy
 ``algorithm:=fitted_q mode:=eval policy_path:=DIR/policy``), ``loss.png``
 (training and held-out loss per iteration) and ``summary.json``; it prints a
 summary table; invalid step rows are left out with one warning line per kind
-(``--strict`` refuses the bag). ``fitted_q online`` (``rl_agent.fitted_q_online``)
+(``--strict`` refuses the bag). ``fitted_q online`` (``rl_agent.fitted_q_cli_online``)
 runs the online loop through the nodes. ``fitted_q evaluate DIR [BAG...]`` estimates the saved
 policy's value offline by FQE on bags, and on the sim env the bags named
 (their ``/rl/env_info``): exactly where the env has a known model, by greedy
@@ -365,7 +365,7 @@ def _run(options: argparse.Namespace) -> None:
         print(f'fitted_q train: {", ".join(dataset.sources)} -> {options.out}')
         print(_table(summary_rows(summary)))
     elif options.command == 'online':
-        from rl_agent.fitted_q_online import online
+        from rl_agent.fitted_q_cli_online import online
 
         report = online(options.env, options.num_envs, options.steps, _config(options), options.out,
                         seed=options.seed, episodes=options.episodes)
