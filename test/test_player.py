@@ -65,15 +65,33 @@ def content(message: BagMessage):
     return message.data
 
 
-def relative_times(messages: list[BagMessage]) -> np.ndarray:
-    times = np.array([m.log_time for m in messages], dtype=np.int64)
-    return (times - times[0]) / 1e9
+def handed_out(playback: Playback, start: int, tick: int) -> list[tuple[int, BagMessage]]:
+    """Drive the core as the node's timer does, on an injected clock: (time handed out, message)."""
+    out, now = [], start
+    while not playback.done:
+        out.extend((now, message) for message in playback.due(now))
+        now += tick
+    return out
+
+
+def test_player_core_hands_a_recorded_session_out_at_its_times_over_rate(tmp_path):
+    path = tmp_path / 'session'
+    write_session(path, 150, 20)  # 3 s of steps
+    with Reader(path) as reader:
+        recorded = list(reader.messages())
+        playback = Playback(reader.messages, rate=2.0, loop=False, now=0)
+        sent = handed_out(playback, 0, MS)  # the node's 1 ms timer
+    assert [message for _, message in sent] == recorded
+    # Due at (log time - first) / rate; a 1 ms tick hands each out at the first tick at or after that.
+    due = [(m.log_time - recorded[0].log_time) // 2 for m in recorded]
+    assert [when for when, _ in sent] == [-(-time // MS) * MS for time in due]
+    assert sent[-1][0] == 1_500 * MS  # 150 steps 20 ms apart, after env_info, at twice the speed
 
 
 @pytest.mark.slow
-def test_player_record_play_record_gives_the_same_messages_at_scaled_times(launch, tmp_path):
+def test_player_record_play_record_gives_the_same_messages_in_order(launch, tmp_path):
     original, again = tmp_path / 'original', tmp_path / 'again'
-    write_session(original, 150, 20)  # 3 s of steps
+    write_session(original, 150, 20)
     recorder = launch('recorder', {'output': str(again)})
     player = launch('player', {'bag': str(original), 'rate': 2.0, 'wait_for_subscribers': 1})
     player.process.wait(timeout=60)
@@ -83,12 +101,9 @@ def test_player_record_play_record_gives_the_same_messages_at_scaled_times(launc
         before = list(reader.messages())
     with Reader(again) as reader:
         after = list(reader.messages())
-    # DDS pads a sample to 4 bytes, so env_info is compared by its text.
+    # DDS pads a sample to 4 bytes, so env_info is compared by its text. The timing is the core's
+    # (tested above on an injected clock); over DDS only the order and the count are checked.
     assert [(m.topic, content(m)) for m in after] == [(m.topic, content(m)) for m in before]
-    # Steps only: env_info is latched, so its receive time is when the recorder joined.
-    drift = np.abs(relative_times(before[1:]) / 2.0 - relative_times(after[1:]))
-    assert drift.max() < 0.15, drift.max()
-    assert relative_times(after[1:])[-1] == pytest.approx(1.49, abs=0.15)
 
 
 @pytest.mark.slow
