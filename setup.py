@@ -24,7 +24,7 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml'))),
     ],
-    install_requires=['setuptools', 'numpy', 'PyYAML', 'gymnasium'],
+    install_requires=['setuptools', 'numpy', 'PyYAML', 'gymnasium', 'rosbags'],
     zip_safe=True,
     maintainer='ros2_rl developers',
     maintainer_email='ros2_rl@example.com',

@@ -16,7 +16,7 @@ import pytest
 from bounded import run_python
 
 ROS_PREFIXES = ('rclpy', 'std_msgs', 'rosidl', 'rpyutils', 'rmw')
-PURE = ['msg_bridge.contract', 'msg_bridge.transitions', 'rl_agent.algorithms', 'rl_env_sim.envs']
+PURE = ['msg_bridge.contract', 'msg_bridge.transitions', 'msg_bridge.spec', 'rl_agent.algorithms', 'rl_env_sim.envs']
 CHILD = '''
 import importlib, json, sys, traceback
 

@@ -5,7 +5,7 @@ bytes in recorded ones, so it must name only fields the message type declares:
 never ``__class__``, never the ``_pose`` slot behind the ``pose`` property. Both
 sources are turned into one description (type name -> field name -> ``FieldType``)
 that ``paths.resolve`` checks every path against: the ros2msg schemas a
-bag carries (parsed by mcap_ros2's vendored rosidl parser) and, for live
+bag carries (parsed by rosbags' public message-definition parser) and, for live
 messages, the rosidl class's own ``get_fields_and_field_types()``.
 
 The classes of nested types are found with ``message_types.message_class``,
@@ -17,6 +17,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from rosbags.interfaces import Nodetype
+from rosbags.typesys import TypesysError, get_types_from_msg
+
+from msg_bridge.errors import BagError, InvalidMessage
 from msg_bridge.message_types import message_class
 
 __all__ = [
@@ -61,39 +65,65 @@ def short_name(type_name: str) -> str:
 
 
 def parse_definitions(schema_name: str, text: str) -> Definitions:
-    """Every type in a concatenated ros2msg schema, with its fields in order (mcap_ros2's parser)."""
-    from mcap_ros2._vendor.rosidl_adapter.parser import parse_message_string
+    """Every type in a concatenated ros2msg schema, with its fields in order (rosbags' msg parser).
 
+    :raises InvalidMessage: when a part does not parse as ros2msg or declares a field name twice.
+    """
     types: Definitions = {}
     current = schema_name
     for part in _DELIMITER.split(text):
         lines = [line for line in part.splitlines() if line.strip()]
         if lines and lines[0].startswith('MSG:'):
             current, lines = lines[0].split(None, 1)[1].strip(), lines[1:]
-        package, name = current.split('/')[0], current.split('/')[-1]
-        spec = parse_message_string(package, name, '\n'.join(lines))
-        fields = {}
-        for item in spec.fields:
-            kind = item.type
-            base = kind.type if kind.is_primitive_type() else f'{kind.pkg_name}/{kind.type}'
-            array = '' if not kind.is_array else 'fixed' if kind.is_fixed_size_array() else 'sequence'
-            fields[item.name] = FieldType(base, array, kind.array_size)
-        types[f'{package}/{name}'] = fields
+        try:
+            parsed = get_types_from_msg('\n'.join(lines) + '\n', current)
+        except TypesysError as error:
+            rest = str(error).strip().splitlines()[-1][:120]  # rosbags ends its message with the text it stopped at
+            raise InvalidMessage(f'{current} does not parse as ros2msg at {rest!r}') from None
+        for name, (_, fields) in parsed.items():
+            names = [item for item, _ in fields]
+            if len(set(names)) < len(names):
+                twice = next(item for item in names if names.count(item) > 1)
+                raise InvalidMessage(f'{current} declares the field {twice!r} twice')
+            types[short_name(name)] = {item: _schema_field(kind) for item, kind in fields}
     return types
 
 
+def _schema_field(kind: tuple) -> FieldType:
+    """A rosbags field description (``(Nodetype, details)``) as a ``FieldType``."""
+    node, details = kind
+    if node == Nodetype.ARRAY or node == Nodetype.SEQUENCE:
+        inner, size = details
+        array = 'fixed' if node == Nodetype.ARRAY else 'sequence'
+        return FieldType(_schema_base(inner), array, size or None)
+    return FieldType(_schema_base(kind))
+
+
+def _schema_base(kind: tuple) -> str:
+    """A primitive's name, or ``pkg/Type``; rosbags reads ROS 2's ``wstring`` as a type of the message's package."""
+    node, details = kind
+    if node == Nodetype.BASE:
+        return details[0]
+    return 'wstring' if details.split('/')[-1] == 'wstring' else short_name(details)
+
+
 def message_types(reader) -> dict[str, tuple[str, Definitions]]:
-    """Topic -> (type name, every type its schema defines), from an open ``bag.Reader``."""
+    """Topic -> (type name, every type its schema defines), from an open ``bags.Reader``.
+
+    :raises BagError: naming the bag, the topic and the schema when a schema does not parse.
+    """
     found: dict[str, tuple[str, Definitions]] = {}
     time_type = parse_definitions('builtin_interfaces/msg/Time', _BUILTIN_TIME)['builtin_interfaces/Time']
-    for file in reader.files:
-        for channel in file.channels.values():
-            schema = file.schemas.get(channel.schema_id)
-            if channel.topic in found or schema is None or schema.encoding != 'ros2msg':
-                continue
-            types = {'builtin_interfaces/Time': time_type, 'builtin_interfaces/Duration': time_type}
+    for topic in reader.topics:
+        schema = reader.schema(topic)
+        if schema is None or schema.encoding != 'ros2msg':
+            continue
+        types = {'builtin_interfaces/Time': time_type, 'builtin_interfaces/Duration': time_type}
+        try:
             types.update(parse_definitions(schema.name, schema.data.decode()))
-            found[channel.topic] = (schema.name, types)
+        except (InvalidMessage, UnicodeDecodeError) as error:
+            raise BagError(f'{reader.path}: {topic}: schema {schema.name}: {error}') from None
+        found[topic] = (schema.name, types)
     return found
 
 
