@@ -1,7 +1,7 @@
 """A dataset spec's field series from a bag: every path's numbers with the log time of its message.
 
 Each topic the spec names is read as raw records in one pass over the bag
-(``_topic_records``, the one place that knows the bag reader's API), its paths
+(``Reader.records``, the bag's public bulk API), its paths
 are checked against the bag's own schemas (``types.message_types``) before a
 message is read, and its fields are picked by the numpy fast path
 (``gather``) or, for what that cannot take, decoded one by one with
@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from msg_bridge.bags import Records
 from msg_bridge.errors import BagError
 from msg_bridge.spec import limits
 from msg_bridge.spec.gather import Unsupported, cdr_columns
@@ -51,12 +52,14 @@ def extract(spec: Spec, reader) -> tuple[dict[str, Series], dict[str, np.ndarray
         listing = ', '.join(sorted(types)) or 'none'
         raise BagError(f'{spec.source}: episodes.topic: the bag has no topic {spec.episode_topic} (topics: {listing})')
     topics = spec.topics | {spec.episode_topic} - {None}
+    for topic in sorted(spec.topics):
+        _check_defined(reader, topic, types[topic])
     parts = _topic_records(reader, topics)
     series, stamps = {}, {}
     for topic in sorted(topics):
         names = [name for name, path in spec.paths.items() if path.topic == topic]
         paths = {name: (spec.paths[name], widths[name]) for name in names}
-        found = [(part[3], _columns(reader, topic, types[topic], paths, part)) for part in parts[topic]]
+        found = [(part.log_time, _columns(reader, topic, types[topic], paths, part)) for part in parts[topic]]
         log_time = np.concatenate([time for time, _ in found]) if found else np.empty(0, np.int64)
         order = np.argsort(log_time, kind='stable')
         stamps[topic] = log_time[order]
@@ -66,62 +69,51 @@ def extract(spec: Spec, reader) -> tuple[dict[str, Series], dict[str, np.ndarray
     return series, stamps
 
 
-def _topic_records(reader, topics: set[str]) -> dict[str, list[tuple]]:
-    """(records, data starts, sizes, log times) of each topic's messages, chunk by chunk, without a copy.
+def _check_defined(reader, topic: str, topic_types: tuple[str, dict]) -> None:
+    """Every message type the topic's schema uses must be defined in it, or no message can be walked or decoded.
 
-    The chunk walk is ``msg_bridge.bags``'s own (the one ``read_steps`` uses).
+    :raises BagError: naming the bag, the topic and the first type the schema uses but does not define.
     """
-    from msg_bridge.bags.reader import _channel_ids, _chunk_offsets
+    type_name, definitions = topic_types
+    for fields in definitions.values():
+        for kind in fields.values():
+            if '/' in kind.base and kind.base not in definitions:
+                raise BagError(f'{reader.path}: {topic}: schema {type_name} uses {kind.base}, which it does not define')
 
-    parts: dict[str, list[tuple]] = {topic: [] for topic in topics}
-    for chunk in reader._chunks(topics, None, None):
-        records = chunk.load()
-        if records is not None:
-            _add_parts(parts, chunk.file, records, _chunk_offsets(chunk, records, _channel_ids(chunk.file, topics)))
-    for file in reader.files:
-        if file.loose:
-            _add_parts(parts, file, file.buffer, np.array(file.loose, dtype=np.int64))
+
+def _topic_records(reader, topics: set[str]) -> dict[str, list[Records]]:
+    """Each topic's messages, buffer by buffer (a chunk, or a file's messages outside chunks), without a copy."""
+    parts: dict[str, list[Records]] = {topic: [] for topic in topics}
+    for records in reader.records(topics):
+        for topic, found in parts.items():
+            mask = records.on(topic)
+            if mask.any():
+                found.append(records.where(mask))
     return parts
 
 
-def _add_parts(parts: dict[str, list[tuple]], file, records: np.ndarray, offsets: np.ndarray) -> None:
-    from msg_bridge.bags.reader import _message_fields
-
-    if not len(offsets):
-        return
-    channel, _, log_time, _, start, size = _message_fields(records, offsets)
-    for topic, found in parts.items():
-        mask = np.isin(channel, [cid for cid, entry in file.channels.items() if entry.topic == topic])
-        if mask.any():
-            found.append((records, start[mask], size[mask], log_time[mask]))
-
-
 def _columns(reader, topic: str, topic_types: tuple[str, dict], paths: dict[str, tuple[FieldPath, int]],
-             part: tuple) -> dict[str, np.ndarray]:
+             part: Records) -> dict[str, np.ndarray]:
     try:
-        return cdr_columns(*part, topic_types, paths)
+        return cdr_columns(part.buffer, part.start, part.size, part.log_time, topic_types, paths)
     except Unsupported:
-        return _decoded_columns(*part, reader, topic, paths)
+        return _decoded_columns(part, reader, topic, paths)
 
 
-def _decoded_columns(records: np.ndarray, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray, reader,
-                     topic: str,
+def _decoded_columns(part: Records, reader, topic: str,
                      paths: dict[str, tuple[FieldPath, int]]) -> dict[str, np.ndarray]:
     """The slow path: decode each message with ``mcap_ros2`` and pick the fields in Python."""
     from mcap_ros2.decoder import DecoderFactory
 
-    schema = next(file.schemas[channel.schema_id] for file in reader.files for channel in file.channels.values()
-                  if channel.topic == topic)
-    decode = DecoderFactory().decoder_for('cdr', schema)
+    decode = DecoderFactory().decoder_for('cdr', reader.schema(topic))
     getters = {name: getter(path) for name, (path, _) in paths.items()}
     values: dict[str, list] = {name: [] for name in paths}
-    for start, size, log_time in zip(starts.tolist(), sizes.tolist(), log_times.tolist()):
+    for index, log_time in enumerate(part.log_time.tolist()):
         try:
-            decoded = decode(records[start:start + size].tobytes())
-        except (struct.error, ValueError, IndexError, RecursionError) as error:
+            decoded = decode(part.payload(index))
+        except (struct.error, ValueError, IndexError, RecursionError, NotImplementedError) as error:
             raise BagError(f'{reader.path}: {topic}: the message at log time {log_time} ns does not decode '
                            f'as its schema says ({str(error)[:200]})') from None
         for name, (path, width) in paths.items():
             values[name].append(numbers(getters[name], decoded, width, path, log_time))
     return {name: np.array(values[name], dtype=np.float64).reshape(-1, paths[name][1]) for name in paths}
-
