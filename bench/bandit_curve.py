@@ -2,7 +2,7 @@
 
 Sutton and Barto's testbed: arm means ~ N(0, 1), unit reward noise, 2000
 independent runs of 1000 pulls, here 2000 envs of ``gaussian_bandit`` stepped
-together in numpy (``rl_agent.algorithms.bandits.play``, no ROS). Every
+together in numpy (``rl_agent.evaluation.play``, no ROS). Every
 strategy plays the same 2000 problems (same env seed). The figure shows the
 average reward and the share of pulls of the best arm at each step; the
 contextual panel compares LinUCB with the context-free strategies on
@@ -28,10 +28,10 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from msg_bridge.codec import EnvInfo  # noqa: E402
 from rl_agent.algorithms import ALGORITHMS  # noqa: E402
-from rl_agent.algorithms.bandits import BanditRun, play  # noqa: E402
+from rl_agent.evaluation import BanditRun, play  # noqa: E402
 from rl_env_sim.envs import make_env  # noqa: E402
+from rl_env_sim.session import describe  # noqa: E402
 
 TESTBED = {'epsilon_greedy': 'epsilon-greedy, epsilon = 0.1', 'ucb1': 'UCB1, c = 1',
            'thompson': 'Thompson sampling, N(0, 1) prior'}
@@ -42,10 +42,8 @@ CONTEXTUAL = {'linucb': 'LinUCB, alpha = 1', 'ucb1': 'UCB1 (context-free)',
 def run(algorithm: str, env_name: str, runs: int, steps: int, seed: int) -> tuple[BanditRun, float]:
     """One strategy on ``runs`` problems; returns the run and its wall time."""
     env = make_env(env_name, runs, max_episode_steps=steps)
-    info = EnvInfo(env=env.name, num_envs=runs, observation_size=env.observation_size,
-                   num_actions=env.num_actions, num_states=env.num_states)
     entry = ALGORITHMS[algorithm]
-    agent = entry.build(info, entry.config(seed=seed))
+    agent = entry.build(describe(env), entry.config(seed=seed))
     start = time.perf_counter()
     result = play(env, agent, steps, seed)
     return result, time.perf_counter() - start

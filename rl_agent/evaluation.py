@@ -21,10 +21,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from msg_bridge.codec import step_array
-from msg_bridge.contract import ActionBatch, EnvInfo
+from msg_bridge.contract import ActionBatch, EnvInfo, StepBatch
 from msg_bridge.errors import InvalidMessage, PolicyFileError, RlError
-from msg_bridge.transitions import TransitionBuilder
+from msg_bridge.transitions import TransitionBuilder, Transitions
 from rl_agent.algorithms import Agent, algorithm_entry, build_agent
 from rl_agent.algorithms.planning import evaluate_policy, start_value, value_iteration
 from rl_agent.episode_stats import EpisodeStats
@@ -32,7 +31,7 @@ from rl_agent.policy_file import load_arrays, restore
 from rl_env_sim.envs import BatchEnv, make_env
 from rl_env_sim.session import EnvSession
 
-__all__ = ['EvaluationReport', 'greedy_policy', 'exact_value', 'run_loop', 'evaluate', 'main']
+__all__ = ['EvaluationReport', 'BanditRun', 'greedy_policy', 'exact_value', 'run_loop', 'play', 'evaluate', 'main']
 
 
 @dataclass(frozen=True)
@@ -72,30 +71,65 @@ def exact_value(agent: Agent, env: BatchEnv, gamma: float) -> tuple[float, float
 
 
 def run_loop(agent: Agent, env: BatchEnv, *, steps: int | None = None, episodes: int | None = None,
-             learn: bool = True, seed: int = 0, until: Callable[[EpisodeStats], bool] | None = None) -> EpisodeStats:
+             learn: bool = True, seed: int = 0, until: Callable[[EpisodeStats], bool] | None = None,
+             on_batch: Callable[[StepBatch, Transitions], object] | None = None) -> EpisodeStats:
     """Run the closed loop in-process, as the env_sim and learner nodes do, until a budget is spent.
+
+    This is the one in-process loop: evaluation, the tests and the benchmarks
+    all drive an agent through it, so what they measure is what the nodes do.
 
     :param steps: stop after this many env steps (summed over envs).
     :param episodes: stop once this many episodes have finished; their returns
         are the last ``episodes`` entries of the result's ``recent``.
     :param learn: update the agent and explore (train mode), else act greedily (eval mode).
     :param until: also stop once this returns True, asked after every batch (e.g. a learning-curve check).
+    :param on_batch: called with every step batch and the transitions it completed, once the agent has
+        learned from them and before it answers (e.g. to record rewards or the env's ground truth).
     """
     session = EnvSession(env, seed)
     builder = TransitionBuilder(env.action_size)
     stats = EpisodeStats(window=episodes or 100)
     batch = session.reset()
     while (steps is None or stats.steps < steps) and (episodes is None or stats.episodes < episodes):
-        transitions, _ = builder.add(step_array(batch))
+        transitions, _ = builder.add(batch.to_rows())
         if learn:
             agent.update(transitions)
         stats.add(transitions)
+        if on_batch is not None:
+            on_batch(batch, transitions)
         if until is not None and until(stats):
             break
         actions = agent.act(batch.observation, explore=learn, env_index=batch.env_index)
         actions = np.asarray(actions).reshape(len(batch), -1)
         batch = session.offer(ActionBatch(batch.env_index, batch.episode, batch.step, actions))
     return stats
+
+
+@dataclass(frozen=True)
+class BanditRun:
+    """Per-step arrays (steps, N) of one in-process run of a bandit strategy."""
+
+    reward: np.ndarray
+    regret: np.ndarray
+    """expected regret of each pull as the env reports it (NaN where the env restarted)"""
+
+
+def play(env: BatchEnv, agent: Agent, steps: int, seed: int) -> BanditRun:
+    """``steps`` batch steps of ``agent`` on a bandit env (a ``BatchEnv`` with ``last_regret``), through ``run_loop``.
+
+    For the testbed, the benchmark curve and the tests: the agent learns from
+    the transitions the learner node would build, and every batch step's
+    rewards and the env's ground-truth regret are kept.
+    """
+    rewards: list[np.ndarray] = []
+    regrets: list[np.ndarray] = []
+
+    def record(batch: StepBatch, transitions: Transitions) -> None:
+        rewards.append(batch.reward.copy())
+        regrets.append(env.last_regret().copy())
+
+    run_loop(agent, env, seed=seed, on_batch=record, until=lambda stats: len(rewards) > steps)
+    return BanditRun(np.array(rewards[1:]), np.array(regrets[1:]))  # batch 0 is the reset: no pull yet
 
 
 def evaluate(agent: Agent, env: BatchEnv, gamma: float, episodes: int = 100, seed: int = 0) -> EvaluationReport:

@@ -24,7 +24,6 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from msg_bridge.codec import (
-    EnvInfo,
     GroundTruthBatch,
     accept_actions,
     encode_env_info,
@@ -38,7 +37,7 @@ from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
 from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, GROUND_TRUTH_TOPIC, STEP_TOPIC, latched_qos, stream_qos
 from rl_env_sim.envs import make_env
-from rl_env_sim.session import EnvSession
+from rl_env_sim.session import EnvSession, describe
 
 __all__ = ['EnvSimConfig', 'EnvSimNode', 'main']
 
@@ -79,12 +78,7 @@ class EnvSimNode(Node):
         env = make_env(config.env, config.num_envs, config.max_episode_steps or None, config.options())
         first_episode = time.time_ns() // 1000  # unique (env, episode) keys across restarts
         self.session = EnvSession(env, config.seed, config.first_env_index, first_episode)
-        self.info = EnvInfo(
-            env=config.env, num_envs=env.num_envs, observation_size=env.observation_size,
-            action_size=env.action_size, first_env_index=config.first_env_index,
-            num_actions=env.num_actions, num_states=env.num_states,
-            max_episode_steps=env.max_episode_steps, seed=config.seed, options=config.options(),
-        )
+        self.info = describe(env, first_env_index=config.first_env_index, seed=config.seed, options=config.options())
         self.drops = DropCounter(self.get_logger().warning)
         self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos(config.qos_depth))
         self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())

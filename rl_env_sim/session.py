@@ -20,10 +20,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from msg_bridge.contract import ActionBatch, StepBatch
+from msg_bridge.contract import ActionBatch, EnvInfo, StepBatch
 from rl_env_sim.envs import BatchEnv
 
-__all__ = ['EnvSession', 'SessionStats']
+__all__ = ['EnvSession', 'SessionStats', 'describe']
+
+
+def describe(env: BatchEnv, *, first_env_index: int = 0, seed: int | None = None,
+             options: dict | None = None) -> EnvInfo:
+    """The description an env node announces for ``env``: what a learner builds its agent from.
+
+    One place for it, so the node, the in-process tests and the benchmarks
+    hand agents the same description.
+    """
+    return EnvInfo(env=env.name, num_envs=env.num_envs, observation_size=env.observation_size,
+                   action_size=env.action_size, first_env_index=first_env_index, num_actions=env.num_actions,
+                   num_states=env.num_states, max_episode_steps=env.max_episode_steps, seed=seed,
+                   options=dict(options or {}))
 
 
 @dataclass

@@ -11,23 +11,20 @@ from msg_bridge.codec import EnvInfo, GroundTruthBatch, decode_ground_truth, enc
 from msg_bridge.errors import ConfigError, InvalidMessage
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms import ALGORITHMS, policy_metadata
-from rl_agent.algorithms.bandits import LinUcb, LinUcbConfig, play
+from rl_agent.algorithms.bandits import LinUcb, LinUcbConfig
+from rl_agent.evaluation import play
 from rl_agent.policy_file import load_arrays, restore, save_arrays
 from rl_env_sim.envs import make_env
+from rl_env_sim.session import describe
 
 BERNOULLI_MEANS = [0.1, 0.3, 0.5, 0.7, 0.9]
-
-
-def info_of(env) -> EnvInfo:
-    return EnvInfo(env=env.name, num_envs=env.num_envs, observation_size=env.observation_size,
-                   num_actions=env.num_actions, num_states=env.num_states)
 
 
 def run(algorithm: str, env_name: str, runs: int, steps: int, seed: int = 1, seed_of_agent: int = 0, **config):
     """Play one registered strategy on ``runs`` independent problems; returns the env and the run."""
     env = make_env(env_name, runs, max_episode_steps=steps)
     entry = ALGORITHMS[algorithm]
-    agent = entry.build(info_of(env), entry.config(seed=seed_of_agent, **config))
+    agent = entry.build(describe(env), entry.config(seed=seed_of_agent, **config))
     return env, play(env, agent, steps, seed)
 
 
@@ -115,14 +112,20 @@ def test_linucb_sherman_morrison_matches_a_direct_ridge_solve():
             np.testing.assert_allclose(agent.b[e, a], features[rows].T @ reward[rows], atol=1e-12)
 
 
+def saved_and_restored(tmp_path, algorithm: str, env, pulls: int, seed: int) -> tuple:
+    """An agent after ``pulls`` batch steps, and a fresh one restored from its policy file."""
+    entry = ALGORITHMS[algorithm]
+    agent = entry.build(describe(env), entry.config())
+    play(env, agent, pulls, seed=seed)
+    save_arrays(tmp_path / algorithm, agent.state(), policy_metadata(algorithm, agent))
+    fresh = entry.build(describe(env), entry.config())
+    restore(fresh, tmp_path / algorithm, algorithm)
+    return agent, fresh
+
+
 def test_bandit_agent_state_round_trips_through_a_policy_file(tmp_path):
     env = make_env('bernoulli_bandit', 4, options={'means': BERNOULLI_MEANS})
-    entry = ALGORITHMS['ucb1']
-    agent = entry.build(info_of(env), entry.config())
-    play(env, agent, 50, seed=3)
-    save_arrays(tmp_path / 'ucb', agent.state(), policy_metadata('ucb1', agent))
-    fresh = entry.build(info_of(env), entry.config())
-    restore(fresh, tmp_path / 'ucb', 'ucb1')
+    agent, fresh = saved_and_restored(tmp_path, 'ucb1', env, 50, seed=3)
     np.testing.assert_array_equal(fresh.means(fresh.rows(None, 4)), agent.means(agent.rows(None, 4)))
     assert fresh.counts.sum() == 4 * 50
 
@@ -135,12 +138,7 @@ def test_thompson_samples_are_independent_of_an_env_with_the_same_seed():
 
 def test_linucb_restored_from_a_policy_file_acts_like_the_saved_one(tmp_path):
     env = make_env('contextual_bandit', 8)
-    entry = ALGORITHMS['linucb']
-    agent = entry.build(info_of(env), entry.config())
-    play(env, agent, 60, seed=2)
-    save_arrays(tmp_path / 'linucb', agent.state(), policy_metadata('linucb', agent))
-    fresh = entry.build(info_of(env), entry.config())
-    restore(fresh, tmp_path / 'linucb', 'linucb')
+    agent, fresh = saved_and_restored(tmp_path, 'linucb', env, 60, seed=2)
     np.testing.assert_allclose(fresh.theta, agent.theta, atol=1e-12)
     context = env.reset()
     np.testing.assert_array_equal(fresh.act(context, explore=False), agent.act(context, explore=False))

@@ -10,16 +10,16 @@ from math import comb
 import numpy as np
 import pytest
 
-from msg_bridge.codec import ActionBatch, EnvInfo, step_array
+from msg_bridge.codec import EnvInfo
 from msg_bridge.errors import ConfigError
-from msg_bridge.transitions import TransitionBuilder, Transitions
+from msg_bridge.transitions import Transitions
 from rl_agent.algorithms import ALGORITHMS, policy_metadata
 from rl_agent.algorithms.features import OneHot, Polynomial, TileCoding, parse_bounds
 from rl_agent.algorithms.function_approx import QApprox, QApproxConfig, bellman_target, build_q_approx
 from rl_agent.algorithms.mlp import MLP, SGD, Adam
+from rl_agent.evaluation import run_loop
 from rl_agent.policy_file import load_arrays, restore, save_arrays
 from rl_env_sim.envs import make_env
-from rl_env_sim.session import EnvSession
 
 CARTPOLE = EnvInfo(env='CartPole-v1', num_envs=8, observation_size=4, num_actions=2)
 CAP = 500.0  # CartPole-v1's time limit, hence its largest return
@@ -229,23 +229,20 @@ def greedy_returns(agent: QApprox, env_name: str, episodes: int, seed: int) -> n
 
 def train(agent: QApprox, env_name: str, num_envs: int, max_steps: int,
           solved: Callable[[], bool] | None = None, check_every: int = 2_000) -> int:
-    """Train as the learner node does (session, step rows, transition builder); returns the env steps used.
+    """Train through the in-process loop the nodes' path runs (``run_loop``); returns the env steps used.
 
     :param solved: asked every ``check_every`` env steps; training stops once it says yes.
     """
-    session = EnvSession(make_env(env_name, num_envs), agent.config.seed)
-    builder = TransitionBuilder(1)
-    batch = session.reset()
     next_check = check_every
-    while agent.steps < max_steps:
-        transitions, _ = builder.add(step_array(batch))
-        agent.update(transitions)
-        if solved is not None and agent.steps >= next_check:
-            next_check += check_every
-            if solved():
-                break
-        actions = agent.act(batch.observation)[:, None]
-        batch = session.offer(ActionBatch(batch.env_index, batch.episode, batch.step, actions))
+
+    def stop(stats) -> bool:
+        nonlocal next_check
+        if solved is None or agent.steps < next_check:
+            return False
+        next_check += check_every
+        return solved()
+
+    run_loop(agent, make_env(env_name, num_envs), steps=max_steps, seed=agent.config.seed, until=stop)
     return agent.steps
 
 

@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from msg_bridge.codec import StepBatch, step_array
 from msg_bridge.config import option, validate
 from msg_bridge.errors import ConfigError, PolicyFileError
 from msg_bridge.transitions import TransitionBuilder, Transitions, pair_rows
 from rl_agent.algorithms import policy_metadata
 from rl_agent.algorithms.planning import evaluate_policy, greedy, start_value, value_iteration
 from rl_agent.algorithms.q_learning import QLearning, QLearningConfig, epsilon_greedy
+from rl_agent.evaluation import run_loop
 from rl_agent.policy_file import load_arrays, restore, save_arrays
 from rl_env_sim.envs import make_env
 
@@ -57,19 +57,7 @@ def test_q_learning_in_process_solves_frozenlake():
     env = make_env('FrozenLake-v1', 64)
     model = env.model
     agent = QLearning(16, 4, QLearningConfig(epsilon_decay_steps=50_000, seed=1))
-    builder = TransitionBuilder()
-    observation = env.reset(seed=1)
-    episode, step = np.zeros(64, np.int64), np.zeros(64, np.int64)
-    rows = step_array(StepBatch(np.arange(64), episode, step, np.zeros(64), np.zeros(64, bool),
-                                np.zeros(64, bool), np.full((64, 1), np.nan), observation))
-    for _ in range(200_000 // 64):
-        agent.update(builder.add(rows)[0])
-        actions = agent.act(rows[:, 7:])
-        result = env.step(actions)
-        episode, step = episode + result.started, np.where(result.started, 0, step + 1)
-        taken = np.where(result.started, np.nan, actions.astype(float))[:, None]
-        rows = step_array(StepBatch(np.arange(64), episode, step, result.reward, result.terminated,
-                                    result.truncated, taken, result.observation))
+    run_loop(agent, env, steps=200_000, seed=1)
     transition, reward = model.transition_matrix(), model.expected_reward()
     optimal = start_value(value_iteration(transition, reward, 0.99).values, model.initial)
     learned = start_value(evaluate_policy(transition, reward, greedy(agent.q_values), 0.99), model.initial)

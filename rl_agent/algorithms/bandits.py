@@ -16,8 +16,8 @@ env_sim's default seed and the agents' are both 0, and a Thompson sampler
 drawing from ``default_rng(0)`` would sample exactly the arm means the env
 drew from ``default_rng(0)``, a perfect and silent cheat.
 
-``play`` runs a strategy against a batched env in-process (no ROS), for the
-testbed, the benchmark curve and the tests.
+``rl_agent.evaluation.play`` runs a strategy against a batched env in-process
+(no ROS), for the testbed, the benchmark curve and the tests.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from rl_agent.policy_file import check_nonnegative
 
 __all__ = [
     'EpsilonGreedyConfig', 'UcbConfig', 'ThompsonConfig', 'LinUcbConfig',
-    'EpsilonGreedy', 'Ucb1', 'ThompsonSampling', 'LinUcb', 'BanditRun', 'play',
+    'EpsilonGreedy', 'Ucb1', 'ThompsonSampling', 'LinUcb',
     'build_epsilon_greedy', 'build_ucb1', 'build_thompson', 'build_linucb',
 ]
 
@@ -320,36 +320,3 @@ def build_thompson(info: EnvInfo, config: ThompsonConfig) -> ThompsonSampling:
 
 def build_linucb(info: EnvInfo, config: LinUcbConfig) -> LinUcb:
     return LinUcb(_arms(info, 'linucb'), info.observation_size, config)
-
-
-@dataclass(frozen=True)
-class BanditRun:
-    """Per-step arrays (steps, N) of one in-process run."""
-
-    reward: np.ndarray
-    regret: np.ndarray
-    """expected regret of each pull as the env reports it (NaN where the env restarted)"""
-
-
-def play(env, agent, steps: int, seed: int) -> BanditRun:
-    """Run ``agent`` on a batched env (a ``BatchEnv`` with ``last_regret``) for ``steps`` batch steps.
-
-    The agent sees the same transitions the learner node would build from the
-    step topic; rows where the env restarted instead of pulling are left out.
-    """
-    count = env.num_envs
-    rewards, regrets = np.zeros((steps, count)), np.zeros((steps, count))
-    observation = env.reset(seed=seed)
-    episode = np.zeros(count, dtype=np.int64)
-    env_index = np.arange(count)
-    for step in range(steps):
-        actions = agent.act(observation, env_index=env_index)
-        result = env.step(actions)
-        pulled = ~result.started
-        moves = Transitions(observation, actions.reshape(count, 1).astype(np.float64), result.reward,
-                            result.observation, result.terminated, result.truncated, env_index, episode.copy())
-        agent.update(moves.select(pulled))
-        episode += result.started
-        rewards[step], regrets[step] = result.reward, env.last_regret()
-        observation = result.observation
-    return BanditRun(rewards, regrets)
