@@ -13,6 +13,14 @@ worked example compares policies. ``rate`` may run robot time faster than
 wall time (``dt`` seconds of robot time per tick). A command whose speeds are
 not finite is dropped and counted (the robot keeps the last good one): a NaN
 turn rate would otherwise put NaN into every later pose.
+
+With ``lockstep`` the robot waits for its driver: once a first command has
+come, a tick steps only if a command (good or dropped) arrived since the last
+publish. Free-running, a driver that answers after the next tick lets two
+statuses fall between the same two commands (at an episode end, the terminal
+and the reset one, so a recording loses the terminated step); in lockstep each
+command sits between the step it answers and the next, whatever the load, and
+``rate`` is only the fastest pace.
 """
 
 from __future__ import annotations
@@ -40,6 +48,8 @@ class RobotSimConfig:
     rate: float = option(50.0, 'steps per second of wall time', low=0.1, high=10_000.0)
     frame_id: str = option('odom', 'frame of the odometry and the goal')
     max_episodes: int = option(0, 'exit after this many finished episodes (0: never)', low=0)
+    lockstep: bool = option(False, 'after the first command, step only once a command arrived since the last '
+                                   'publish (the robot waits for its driver)')
 
     def __post_init__(self) -> None:
         validate(self)
@@ -55,6 +65,8 @@ class RobotSimNode(Node):
         self.episode = 0
         self.episode_return = 0.0
         self.ended = False
+        self.driven = False  # a command has come: from now on, lockstep waits for one per step
+        self.answered = False  # a command came since the last publish
         self.finished = False  # read by run_node
         self.robot.reset()
         self.status_publisher = self.create_publisher(Float64MultiArray, '/robot/status', stream_qos())
@@ -64,6 +76,7 @@ class RobotSimNode(Node):
         self.create_timer(1.0 / self.config.rate, self.tick)
 
     def on_command(self, msg: Twist) -> None:
+        self.driven = self.answered = True
         if not (math.isfinite(msg.linear.x) and math.isfinite(msg.angular.z)):
             self.drops.drop('/cmd_vel', 'not finite', f'dropped a command: linear.x {msg.linear.x}, '
                                                       f'angular.z {msg.angular.z}, expected finite speeds')
@@ -71,6 +84,8 @@ class RobotSimNode(Node):
         self.command = msg
 
     def tick(self) -> None:
+        if self.config.lockstep and self.driven and not self.answered:
+            return
         if self.ended:
             self.robot.reset()
             self.episode += 1
@@ -80,6 +95,7 @@ class RobotSimNode(Node):
             outcome = self.robot.step(self.command.linear.x, self.command.angular.z)
             self.episode_return += outcome.reward
         self.publish(outcome)
+        self.answered = False
         if outcome.terminated or outcome.truncated:
             self.end_episode(outcome)
 

@@ -56,8 +56,11 @@ def _drive(launch, parameters: dict, episodes: int, extra_nodes=()) -> list[floa
 
     Without ``policy_path`` the learner acts uniformly at random (fitted-Q that never refits):
     the behaviour policy. With it, the learner serves the fitted policy in eval mode.
+    The robot runs in lockstep with its driver, so each /cmd_vel sits between the step it
+    answers and the next however loaded the machine is: a terminated step is never lost
+    between two commands.
     """
-    sim = launch('robot_sim', {'rate': 100.0, **parameters.pop('sim', {})})
+    sim = launch('robot_sim', {'rate': 1000.0, 'lockstep': True, **parameters.pop('sim', {})})
     bridge = launch('spec_bridge', {'spec': str(SPEC)})
     policy = parameters.pop('policy_path', None)
     learner_mode = {'mode': 'eval', 'policy_path': f'{policy}/policy'} if policy else {'refit_every': 10**9}
