@@ -33,6 +33,7 @@ from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import BagError, ConfigError, InvalidMessage, PolicyFileError, RlError
 from msg_bridge.outputs import check_writable
 from msg_bridge.transitions import Transitions
+from rl_agent.algorithms import policy_metadata
 from rl_agent.algorithms.fitted_q import (
     FitResult,
     FittedQAgent,
@@ -239,7 +240,7 @@ def train(dataset: Dataset, config: FittedQConfig, out: str | Path, *, progress:
         summary['fqe_coverage'] = fqe.get('fqe/coverage')
     summary['sim'] = sim_evaluation(agent, dataset.info, config.gamma, episodes, config.seed)
     metadata = {
-        **agent.metadata(), 'steps': len(dataset.data), 'bags': dataset.sources,
+        **policy_metadata('fitted_q', agent), 'steps': len(dataset.data), 'bags': dataset.sources,
         **({'env': dataclasses.asdict(dataset.info)} if dataset.info else {}),  # absent when the bags name none
         'num_actions': dataset.num_actions, 'num_states': dataset.num_states,
         'history': [dataclasses.asdict(record) for record in result.history], 'summary': summary,

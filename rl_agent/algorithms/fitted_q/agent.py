@@ -83,6 +83,6 @@ class FittedQAgent:
         self.q = q_function(str(arrays['regressor']), arrays)
 
     def metadata(self) -> dict:
-        return {'algorithm': 'fitted_q', 'steps': self.steps, 'config': dataclasses.asdict(self.config),
+        return {'steps': self.steps, 'config': dataclasses.asdict(self.config),
                 'regressor': self.q.kind if self.q is not None else self.config.regressor, 'fits': self.fits,
                 'num_actions': self.num_actions, 'num_states': self.num_states}
