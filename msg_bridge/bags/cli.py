@@ -62,7 +62,7 @@ def format_info(path: str | Path) -> str:
     """What ``ros2 bag info`` prints for a bag (and how many corrupt chunks or records it skipped)."""
     with Reader(path) as reader:
         meta = reader.metadata()
-        files = [file.path for file in reader.files]
+        files = reader.paths
         skipped = reader.skipped
     label = 'Files:'
     lines = [f'{label if i == 0 else "":<19}{file.name}' for i, file in enumerate(files)]

@@ -1,49 +1,37 @@
-"""The reader of rosbag2 MCAP bags: files, metadata and messages in log-time order (DESIGN rule 7).
+"""The reader of rosbag2 bags: files, metadata and messages in log-time order (DESIGN rule 7).
 
 The reader takes any rosbag2 MCAP bag (Humble's metadata version 5 to
 Jazzy's 9, or a bare ``.mcap``), in log-time order across split files, with
-topic and time filters. A bag cut short by a crash (no footer, no
-metadata.yaml) is read to its last complete chunk with a ``BagWarning``; so is
-a bag with corrupt chunks or records (``msg_bridge.bags.mcap`` checks every
-size and offset before using it, and counts what it skips). No ROS import:
-data comes out as CDR bytes; ``msg_bridge.bags.steps`` decodes the step topic
-in bulk through ``records`` (``msg_bridge.bags.records``).
+topic and time filters. It owns what every bag has (metadata.yaml, the file
+listing, states, decoding) and reaches the files through the storage the bag
+names (``msg_bridge.bags.storage``; MCAP in ``storage_mcap``). A bag cut short
+by a crash (no footer, no metadata.yaml) is read to its last complete chunk
+with a ``BagWarning``; so is a bag with corrupt chunks or records
+(``msg_bridge.bags.mcap`` checks every size and offset before using it, and
+counts what it skips). No ROS import: data comes out as CDR bytes;
+``msg_bridge.bags.steps`` decodes the step topic in bulk through ``records``
+(``msg_bridge.bags.records``).
 """
 
 from __future__ import annotations
 
-import heapq
-import itertools
 import re
 import warnings
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 from mcap.records import Schema
 
 from msg_bridge.bags import metadata as bag_metadata
-from msg_bridge.bags.mcap import MESSAGE_HEADER, BagWarning, ChunkRef, McapFile
-from msg_bridge.bags.metadata import METADATA_FILE, BagMetadata, FileInfo, TopicInfo
-from msg_bridge.bags.records import Records, gather
+from msg_bridge.bags.mcap import BagWarning
+from msg_bridge.bags.metadata import METADATA_FILE, BagMetadata, TopicInfo
+from msg_bridge.bags.records import BagMessage, Records
+from msg_bridge.bags.storage import STORAGES, BagStorage, Storage, storage_named, storage_of_file
 from msg_bridge.errors import BagError
 
 __all__ = ['BagWarning', 'BagMessage', 'Reader']
 
-_FILE_INDEX = re.compile(r'_(\d+)\.mcap$')
-
-
-@dataclass(frozen=True)
-class BagMessage:
-    """One recorded message, still serialized (times in nanoseconds)."""
-
-    topic: str
-    type: str
-    log_time: int
-    publish_time: int
-    data: bytes
-    sequence: int = 0
+_FILE_INDEX = re.compile(r'_(\d+)\.[^.]+$')
 
 
 def _natural_key(path: Path) -> tuple[int, str]:
@@ -55,17 +43,25 @@ def _warn(text: str) -> None:
     warnings.warn(text, BagWarning, stacklevel=3)
 
 
-class Reader:
-    """Read a rosbag2 MCAP bag (directory) or a bare .mcap file; a context manager.
+def _window(topics: Iterable[str] | None) -> set[str] | None:
+    return set(topics) if topics is not None else None
 
-    :raises BagError: for a missing path, a non-MCAP storage, or a listed file that is absent.
+
+class Reader:
+    """Read a rosbag2 bag (directory) or one bare storage file (``.mcap``); a context manager.
+
+    The storage comes from metadata.yaml's ``storage_identifier``, else from the files' suffix
+    (``msg_bridge.bags.storage.STORAGES``); this class owns what every bag has: metadata.yaml, the file
+    listing, the state, the count check and the decoding.
+
+    :raises BagError: for a missing path, an unknown storage, or a listed file that is absent.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.files: list[McapFile] = []
         self.yaml: BagMetadata | None = None
         self.state = 'new'
+        self._storage: BagStorage | None = None
 
     def __enter__(self) -> Reader:
         self.open()
@@ -74,25 +70,27 @@ class Reader:
     def __exit__(self, *exc_info) -> None:
         self.close()
 
-    def _file_paths(self) -> list[Path]:
+    def _locate(self) -> tuple[Storage, list[Path]]:
         path = self.path
         if path.is_file():
-            return [path]
+            return storage_of_file(path), [path]
         if not path.is_dir():
             raise BagError(f'{path}: no such bag (neither a bag directory nor an .mcap file)')
-        present = sorted(path.glob('*.mcap'), key=_natural_key)
-        if not (path / METADATA_FILE).is_file():
-            if not present:
-                raise BagError(f'{path}: not a bag (no {METADATA_FILE} and no .mcap files)')
-            _warn(f'{path}: no {METADATA_FILE} (recording cut short?); reading {len(present)} .mcap files')
-            return present
-        self.yaml = bag_metadata.load(path / METADATA_FILE)
-        return self._listed_paths(present)
+        if (path / METADATA_FILE).is_file():
+            self.yaml = bag_metadata.load(path / METADATA_FILE)
+            storage = storage_named(self.yaml.storage_identifier, path / METADATA_FILE)
+            return storage, self._listed_paths(_present(path, storage))
+        for storage in STORAGES.values():
+            present = _present(path, storage)
+            if present:
+                _warn(f'{path}: no {METADATA_FILE} (recording cut short?); reading {len(present)} '
+                      f'{storage.suffix} files')
+                return storage, present
+        suffixes = ' or '.join(storage.suffix for storage in STORAGES.values())
+        raise BagError(f'{path}: not a bag (no {METADATA_FILE} and no {suffixes} files)')
 
     def _listed_paths(self, present: list[Path]) -> list[Path]:
         meta, metadata_path = self.yaml, self.path / METADATA_FILE
-        if meta.storage_identifier != 'mcap':
-            raise BagError(f'{metadata_path}: storage {meta.storage_identifier!r}; only mcap bags are read')
         if meta.compression_mode.lower() == 'file':
             raise BagError(f'{metadata_path}: file compression ({meta.compression_format}) is not supported; '
                            'decompress the files or record with chunk compression')
@@ -108,28 +106,38 @@ class Reader:
     def open(self) -> None:
         if self.state != 'new':
             raise BagError(f'{self.path}: reader already {self.state}')
-        self.files = [McapFile(p) for p in self._file_paths()]
+        storage, paths = self._locate()
+        self._storage = storage.reader(paths)
         self.state = 'open'
         if self.yaml is not None:
             self._check_counts()
 
     def close(self) -> None:
-        for file in self.files:
-            file.close()
+        if self._storage is not None:
+            self._storage.close()
         self.state = 'closed'
+
+    @property
+    def paths(self) -> list[Path]:
+        """The storage files read, in bag order (none before ``open``)."""
+        return self._storage.paths if self._storage is not None else []
+
+    @property
+    def skip_reasons(self) -> list[str]:
+        """``<file>: <why>`` for each chunk or record left out so far because it was corrupt."""
+        return self._storage.skipped if self._storage is not None else []
 
     @property
     def skipped(self) -> int:
         """Chunks and records left out so far because they were corrupt (each warned about)."""
-        return sum(len(file.skipped) for file in self.files)
+        return len(self.skip_reasons)
 
     def _check_open(self) -> None:
         if self.state != 'open':
             raise BagError(f'{self.path}: reader is {self.state}, not open')
 
     def _check_counts(self) -> None:
-        for entry, file in zip(self.yaml.files, self.files):
-            counted = _message_count(file)
+        for entry, counted in zip(self.yaml.files, self._storage.message_counts()):
             if entry.message_count and counted is not None and counted != entry.message_count:
                 _warn(f'{self.path / METADATA_FILE}: says {entry.message_count} messages in {entry.path}, '
                       f'the file holds {counted}')
@@ -144,71 +152,30 @@ class Reader:
         self._check_open()
         if self.yaml is not None:
             return self.yaml
-        return _rebuild_metadata(self.files)
-
-    def _chunks(self, topics: set[str] | None, start: int | None, end: int | None) -> list[ChunkRef]:
-        chosen = []
-        for file in self.files:
-            wanted = _channel_ids(file, topics)
-            for chunk in file.chunks:
-                if (start is not None and chunk.end_time < start) or (end is not None and chunk.start_time >= end):
-                    continue
-                if chunk.index and wanted is not None and not wanted & chunk.index.keys():
-                    continue
-                chosen.append(chunk)
-        return sorted(chosen, key=lambda c: c.start_time)
+        return self._storage.metadata()
 
     def records(self, topics: Iterable[str] | None = None, start: int | None = None,
                 end: int | None = None) -> Iterator[Records]:
-        """The messages on ``topics`` (all if None) in [start, end) ns, as arrays over each decompressed chunk.
+        """The messages on ``topics`` (all if None) in [start, end) ns, as arrays over each buffer of the storage.
 
-        The public face of the bulk path (``read_steps``, the dataset spec): one ``Records`` per chunk that
-        holds a wanted message, in chunk start-time order, then one per file for messages outside chunks.
-        Within one, messages are in record order; sort by ``log_time`` (stably) for log-time order. A corrupt
-        chunk is left out with a ``BagWarning`` and counted in ``skipped``.
+        The public face of the bulk path (``read_steps``, the dataset spec). For MCAP: one ``Records`` per
+        chunk that holds a wanted message, in chunk start-time order, then one per file for messages outside
+        chunks. Within one, messages are in record order; sort by ``log_time`` (stably) for log-time order. A
+        corrupt chunk is left out with a ``BagWarning`` and counted in ``skipped``.
         """
         self._check_open()
-        wanted = set(topics) if topics is not None else None
-        for chunk in self._chunks(wanted, start, end):
-            records = chunk.load()
-            if records is not None:
-                found = _records(chunk.file, records, _chunk_offsets(chunk, records, _channel_ids(chunk.file, wanted)),
-                                 wanted, start, end)
-                if len(found):
-                    yield found
-        for file in self.files:
-            found = _records(file, file.buffer, np.array(file.loose, dtype=np.int64), wanted, start, end)
-            if len(found):
-                yield found
+        yield from self._storage.records(_window(topics), start, end)
 
     def schema(self, topic: str) -> Schema | None:
         """The schema a topic's messages were recorded with (the first file's), or None when it has none."""
         self._check_open()
-        for file in self.files:
-            for channel in file.channels.values():
-                if channel.topic == topic:
-                    return file.schemas.get(channel.schema_id)
-        return None
+        return self._storage.schema(topic)
 
     def messages(self, topics: Iterable[str] | None = None, start: int | None = None,
                  end: int | None = None) -> Iterator[BagMessage]:
         """Messages in log-time order across files, on ``topics`` (all if None), in [start, end) ns."""
         self._check_open()
-        wanted = set(topics) if topics is not None else None
-        heap: list[tuple[int, int, BagMessage]] = []
-        order = itertools.count()
-        for file in self.files:
-            for message in _loose_messages(file, wanted, start, end):
-                heapq.heappush(heap, (message.log_time, next(order), message))
-        chunks = self._chunks(wanted, start, end)
-        position = 0
-        while position < len(chunks) or heap:
-            while position < len(chunks) and (not heap or chunks[position].start_time <= heap[0][0]):
-                for message in _chunk_messages(chunks[position], wanted, start, end):
-                    heapq.heappush(heap, (message.log_time, next(order), message))
-                position += 1
-            if heap:
-                yield heapq.heappop(heap)[2]
+        yield from self._storage.messages(_window(topics), start, end)
 
     def decoded(self, topics: Iterable[str] | None = None, start: int | None = None,
                 end: int | None = None) -> Iterator[tuple[BagMessage, object]]:
@@ -244,121 +211,6 @@ def _decoder(factory, schema, topic: str, path: Path):
     return decoder
 
 
-def _channel_ids(file: McapFile, topics: set[str] | None) -> set[int] | None:
-    if topics is None:
-        return None
-    return {cid for cid, channel in file.channels.items() if channel.topic in topics}
-
-
-def _message_count(file: McapFile) -> int | None:
-    if any(not chunk.index for chunk in file.chunks):
-        return None
-    return len(file.loose) + sum(len(times) for chunk in file.chunks for times, _ in chunk.index.values())
-
-
-def _type_of(file: McapFile, channel_id: int) -> tuple[str, str]:
-    channel = file.channels.get(channel_id)
-    if channel is None:
-        return '', ''
-    schema = file.schemas.get(channel.schema_id)
-    return channel.topic, schema.name if schema is not None else ''
-
-
-def _message_fields(records: np.ndarray, offsets: np.ndarray):
-    """Channel ids, sequences, log times, publish times, data starts and lengths of Message records."""
-    head = gather(records, offsets, MESSAGE_HEADER)
-    length = head[:, 1:9].copy().view('<u8').ravel().astype(np.int64)
-    channel = head[:, 9:11].copy().view('<u2').ravel()
-    sequence = head[:, 11:15].copy().view('<u4').ravel()
-    log_time = head[:, 15:23].copy().view('<u8').ravel().astype(np.int64)
-    publish_time = head[:, 23:31].copy().view('<u8').ravel().astype(np.int64)
-    return channel, sequence, log_time, publish_time, offsets + MESSAGE_HEADER, length - (MESSAGE_HEADER - 9)
-
-
-def _records(file: McapFile, buffer: np.ndarray, offsets: np.ndarray, topics: set[str] | None,
-             start: int | None, end: int | None) -> Records:
-    """The Message records at ``offsets`` (checked ones) of ``buffer``, on ``topics``, in [start, end)."""
-    found = Records(file.path, buffer, {cid: entry.topic for cid, entry in file.channels.items()},
-                    *_message_fields(buffer, offsets))
-    keep = np.ones(len(found), dtype=bool)
-    if topics is not None:
-        keep &= np.isin(found.channel, [cid for cid, name in found.topics.items() if name in topics])
-    if start is not None:
-        keep &= found.log_time >= start
-    if end is not None:
-        keep &= found.log_time < end
-    return found if keep.all() else found.where(keep)
-
-
-def _chunk_offsets(chunk: ChunkRef, records: np.ndarray, wanted: set[int] | None) -> np.ndarray:
-    """Message record offsets of the wanted channels (all if None), in record order, checked."""
-    return chunk.file.message_offsets(chunk, records, wanted)
-
-
-def _messages(file: McapFile, found: Records) -> list[BagMessage]:
-    """One BagMessage per record, in log-time order."""
-    raw = found.buffer.tobytes() if len(found) > 8 else None
-    messages = []
-    for row in np.argsort(found.log_time, kind='stable'):
-        topic, type_name = _type_of(file, int(found.channel[row]))
-        begin, size = int(found.start[row]), int(found.size[row])
-        data = raw[begin:begin + size] if raw is not None else found.buffer[begin:begin + size].tobytes()
-        messages.append(BagMessage(topic, type_name, int(found.log_time[row]), int(found.publish_time[row]), data,
-                                   int(found.sequence[row])))
-    return messages
-
-
-def _chunk_messages(chunk: ChunkRef, topics: set[str] | None, start: int | None,
-                    end: int | None) -> list[BagMessage]:
-    records = chunk.load()
-    if records is None:
-        return []
-    offsets = _chunk_offsets(chunk, records, _channel_ids(chunk.file, topics))
-    return _messages(chunk.file, _records(chunk.file, records, offsets, topics, start, end))
-
-
-def _loose_messages(file: McapFile, topics: set[str] | None, start: int | None, end: int | None):
-    offsets = np.array(file.loose, dtype=np.int64)
-    return _messages(file, _records(file, file.buffer, offsets, topics, start, end))
-
-
-def _rebuild_metadata(files: list[McapFile]) -> BagMetadata:
-    """Bag facts from the files alone (no metadata.yaml): counts from the message indexes."""
-    meta = BagMetadata(ros_distro='')
-    topics: dict[str, TopicInfo] = {}
-    for file in files:
-        stored = file.metadata.get('rosbag2', {})
-        meta.ros_distro = meta.ros_distro or stored.get('ROS_DISTRO', '')
-        counts: dict[int, int] = {}
-        for chunk in file.chunks:
-            for cid, (times, _) in chunk.index.items():
-                counts[cid] = counts.get(cid, 0) + len(times)
-        for cid, channel in file.channels.items():
-            topic_name, type_name = _type_of(file, cid)
-            topic = topics.setdefault(topic_name, TopicInfo(
-                topic_name, type_name, channel.message_encoding, _offered_qos(file, channel),
-                channel.metadata.get('topic_type_hash', ''),
-            ))
-            topic.message_count += counts.get(cid, 0)
-        start = min((c.start_time for c in file.chunks), default=0)
-        stop = max((c.end_time for c in file.chunks), default=0)
-        meta.files.append(FileInfo(file.path.name, start, stop - start, sum(counts.values())))
-    meta.topics = list(topics.values())
-    meta.message_count = sum(entry.message_count for entry in meta.files)
-    used = [entry for entry in meta.files if entry.message_count]
-    if used:
-        meta.starting_time = min(entry.starting_time for entry in used)
-        meta.duration = max(entry.starting_time + entry.duration for entry in used) - meta.starting_time
-    return meta
-
-
-
-
-def _offered_qos(file: McapFile, channel) -> list[dict]:
-    """A channel's recorded QoS profiles; none (with a warning) when they do not parse."""
-    try:
-        return bag_metadata.normalize_qos(channel.metadata.get('offered_qos_profiles', ''),
-                                          f'{file.path}: channel {channel.topic}')
-    except BagError as error:
-        _warn(f'{error}; the topic is read with default QoS')
-        return []
+def _present(path: Path, storage: Storage) -> list[Path]:
+    """The files of ``storage`` in a bag directory, in split order."""
+    return sorted(path.glob(f'*{storage.suffix}'), key=_natural_key)

@@ -1,13 +1,14 @@
 """Messages as arrays: the public records API that bulk decoders read a bag through.
 
-``Reader.messages`` builds one Python object per message; the step decode and
-the dataset spec take thousands of messages of one chunk in a few numpy
-operations instead. So a reader also yields ``Records``: one read-only buffer
+``Reader.messages`` builds one Python object per message (``BagMessage``, what
+every storage yields there); the step decode and the dataset spec take
+thousands of messages of one chunk in a few numpy operations instead. So a
+reader also yields ``Records``: one read-only buffer
 (a decompressed chunk, or a file's messages outside chunks) and, for each
 wanted message in it, its channel, topic, times and the place of its payload
 (the serialized CDR bytes) in the buffer. ``gather`` picks the same bytes of
 every payload at once. Nothing here knows the storage format: a storage
-builds ``Records`` from its own container (``msg_bridge.bags.mcap`` for MCAP).
+builds ``Records`` from its own container (``msg_bridge.bags.storage_mcap`` for MCAP).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ['Records', 'gather']
+__all__ = ['BagMessage', 'Records', 'gather']
 
 
 def gather(buffer: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
@@ -38,6 +39,18 @@ def gather(buffer: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
                 buffer[int(starts[0]):], shape=(count, width), strides=(spacing, 1), writeable=False
             )
     return buffer[starts[:, None] + np.arange(width)]
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    """One recorded message, still serialized (times in nanoseconds)."""
+
+    topic: str
+    type: str
+    log_time: int
+    publish_time: int
+    data: bytes
+    sequence: int = 0
 
 
 @dataclass(frozen=True)

@@ -303,8 +303,7 @@ def read_steps(bag: str | Path | Reader, topic: str = STEP_TOPIC, start: int | N
                                       skipped):
                 groups.setdefault(part[0].columns, []).append(part)
     if strict and bag.skipped:
-        path, first = next((file.path, text) for file in bag.files for text in file.skipped.values())
-        raise BagError(f'{path}: {first}')
+        raise BagError(bag.skip_reasons[0])
     steps = _assemble(bag, topic, groups, info, ranges, skipped, validate)
     skipped.warn()
     return steps
