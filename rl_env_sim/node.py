@@ -83,7 +83,7 @@ class EnvSimNode(Node):
         self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos(config.qos_depth))
         self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
         self.ground_truth_publisher = None
-        if hasattr(env, 'last_regret'):  # the env knows what each pull cost (the bandits)
+        if env.has_regret:  # the env knows what each pull cost (the bandits)
             self.ground_truth_publisher = self.create_publisher(
                 Float64MultiArray, GROUND_TRUTH_TOPIC, stream_qos(config.qos_depth)
             )

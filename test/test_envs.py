@@ -120,6 +120,7 @@ def test_every_registered_env_builds_under_its_own_name():
     for name in ENVS:
         env = make_env(name, 2)
         assert env.name == name and env.reset(seed=0).shape == (2, env.observation_size)
+        assert env.has_regret == name.endswith('_bandit')  # only a bandit knows what each pull cost
     assert env_entry('CartPole-v1') is GYMNASIUM and observation_box('hallway') is None
 
 

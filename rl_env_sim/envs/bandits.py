@@ -39,6 +39,7 @@ class ArmedBandit(BatchEnv):
     """
 
     num_states = 1
+    has_regret = True
 
     def __init__(self, num_envs: int, max_episode_steps: int | None, *, arms: str = 'gaussian',
                  num_arms: int = 10, means: list[float] | None = None, noise: float = 1.0) -> None:
@@ -101,6 +102,8 @@ class ContextualBandit(BatchEnv):
     context with an intercept, so the best arm changes from context to
     context and a context-free strategy can at best find the best bias.
     """
+
+    has_regret = True
 
     def __init__(self, num_envs: int, max_episode_steps: int | None, *, num_arms: int = 10,
                  context_size: int = 5, noise: float = 1.0) -> None:

@@ -35,6 +35,8 @@ class BatchEnv:
     """Number of discrete states when the observation is a state index, else None."""
     model = None
     """The known TabularModel where there is one (for exact evaluation), else None."""
+    has_regret = False
+    """Whether ``last_regret()`` gives the expected regret of the last actions (ground truth, the bandits)."""
 
     def __init__(
         self, *, num_envs: int, observation_size: int, num_actions: int | None,
