@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import yaml
+from rclpy.duration import Duration
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
@@ -42,6 +43,7 @@ from rl_env_sim.session import EnvSession, describe
 __all__ = ['EnvSimConfig', 'EnvSimNode', 'main']
 
 WATCH_PERIOD = 0.1
+ACK_TIMEOUT = 1.0  # seconds reliable subscribers get to confirm the last steps at shutdown
 
 
 @dataclass
@@ -147,6 +149,8 @@ class EnvSimNode(Node):
         return response
 
     def close(self) -> None:
+        # The last steps reach every reliable subscriber (a recorder) before the process goes.
+        self.step_publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT))
         stats = self.session.stats
         self.get_logger().info(
             f'stopping: {stats.steps} steps, {stats.episodes} episodes, {stats.foreign_actions} action rows '

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from launch import wait_until
+from test_recorder import ros_node, trigger
 
 from msg_bridge.bags import read_steps
 
@@ -59,7 +59,7 @@ def check_ids(rows: np.ndarray) -> None:
 
 
 @pytest.mark.slow
-def test_soak_memory_stays_flat_and_the_bag_holds_every_step_once(launch, tmp_path):
+def test_soak_memory_stays_flat_and_the_bag_holds_every_step_once(launch, tmp_path, ros_env, monkeypatch):
     bag = tmp_path / 'bag'
     env = launch('env_sim', {'env': 'FrozenLake-v1', 'num_envs': NUM_ENVS})
     recorder = launch('recorder', {'output': str(bag)})
@@ -75,16 +75,15 @@ def test_soak_memory_stays_flat_and_the_bag_holds_every_step_once(launch, tmp_pa
             assert node.process.poll() is None, f'{name} exited:\n{node.output()[-2000:]}'
             samples[name].append(resident_mb(node.process.pid))
         time.sleep(1.0)  # the sampling period of the memory probe, not a synchronization
-    env.interrupt()
+    env.interrupt(timeout=10)  # env_sim exits once the recorder acknowledged its last steps
     taken = int(re.search(r'stopping: (\d+) steps', env.output()).group(1))
     expected_rows = taken + NUM_ENVS  # every step taken, plus the first observation of each env
-
-    def recorded() -> bool:
-        return len(unique_steps(read_steps(bag, validate=False).rows)) >= expected_rows
-
-    wait_until(recorded, timeout=20, what=f'{expected_rows} step rows in the bag', poll=0.5)
+    # The recorder's executor takes events in arrival order, so once it answers a service call made
+    # now, it has written every step it acknowledged; then it closes the bag with all of them.
+    with ros_node(ros_env, monkeypatch) as (node, executor):
+        assert trigger(node, executor, '/recorder/resume').success
     for node in (learner, replay, recorder):
-        node.interrupt(timeout=5)
+        node.interrupt(timeout=30)
     rows = read_steps(bag).rows
     steps = unique_steps(rows)
     assert len(steps) == expected_rows
