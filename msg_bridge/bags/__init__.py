@@ -7,6 +7,11 @@ chunked and indexed by the ``mcap`` package, optionally zstd or lz4
 compressed, and a ``rosbag2`` metadata record; so ``ros2 bag info``,
 ``ros2 bag play``, rosbags and Foxglove open it.
 
+The container is a storage named in ``storage.STORAGES`` (rosbags'
+``STORAGE_PLUGINS``): ``mcap`` (``storage_mcap``) is the one registered; a
+second is one module implementing ``storage.BagStorage`` (and ``FileWriter``
+to be written) and one entry there.
+
 This package's face re-exports the public names, so users import one:
 ``writer.Writer`` writes; ``reader.Reader`` reads any rosbag2 MCAP bag
 (Humble's metadata version 5 to Jazzy's 9, or a bare ``.mcap``) in log-time

@@ -17,12 +17,12 @@ from typing import Protocol
 
 from mcap.records import Schema
 
-from msg_bridge.bags.metadata import BagMetadata
+from msg_bridge.bags.metadata import BagMetadata, TopicInfo
 from msg_bridge.bags.records import BagMessage, Records
-from msg_bridge.bags.storage_mcap import McapBag
+from msg_bridge.bags.storage_mcap import COMPRESSIONS, McapBag, McapFileWriter
 from msg_bridge.errors import BagError
 
-__all__ = ['BagStorage', 'Storage', 'STORAGES', 'storage_named', 'storage_of_file']
+__all__ = ['BagStorage', 'FileWriter', 'Storage', 'STORAGES', 'storage_named', 'storage_of_file']
 
 
 class BagStorage(Protocol):
@@ -59,6 +59,39 @@ class BagStorage(Protocol):
         """Release the files."""
 
 
+class FileWriter(Protocol):
+    """One storage file being written: what ``Writer`` needs of a storage (it splits by opening another).
+
+    Built as ``writer(path, compression, chunk_size)``. A failed write raises ``OSError``; the ``Writer``
+    then calls ``abort`` and, if part of the file is known to be on disk, ``end_at`` that part.
+    """
+
+    @property
+    def position(self) -> int:
+        """Bytes handed to the file so far: when it moves, buffered messages went out."""
+
+    def add_topic(self, topic: TopicInfo, definition: str) -> None:
+        """Declare a topic (its ``ros2msg`` definition) before its first message in this file."""
+
+    def write(self, topic: str, data: bytes, log_time: int, publish_time: int, sequence: int) -> None:
+        """Append one serialized message."""
+
+    def flush(self) -> None:
+        """Write out the messages still buffered (the chunk in progress)."""
+
+    def commit(self) -> int:
+        """Push what was written to the file; return the offset up to which it surely is."""
+
+    def finish(self, metadata: BagMetadata) -> None:
+        """End the file cleanly, given the bag's facts so far, and close it."""
+
+    def abort(self) -> None:
+        """Close the file after a failed write, whatever state it is in."""
+
+    def end_at(self, offset: int, topics: list[str]) -> None:
+        """Make the aborted file readable up to ``offset``, holding messages of ``topics``."""
+
+
 @dataclass(frozen=True)
 class Storage:
     """One registered storage: its name in metadata.yaml, its files' suffix and how to open them."""
@@ -67,10 +100,14 @@ class Storage:
     suffix: str
     """of its files (``.mcap``); picks the storage of a bag without metadata.yaml"""
     reader: Callable[[list[Path]], BagStorage]
+    writer: Callable[[Path, str, int], FileWriter] | None = None
+    """None: bags of this storage are read, not written"""
+    compressions: tuple[str, ...] = ()
+    """what the writer takes as ``compression``"""
 
 
 STORAGES: dict[str, Storage] = {
-    'mcap': Storage('mcap', '.mcap', McapBag),
+    'mcap': Storage('mcap', '.mcap', McapBag, McapFileWriter, tuple(COMPRESSIONS)),
 }
 """Every storage a bag may name, by its ``storage_identifier``."""
 

@@ -1,11 +1,15 @@
-"""The ``mcap`` storage: what ``Reader`` needs of a bag's .mcap files (the ``STORAGES['mcap']`` entry).
+"""The ``mcap`` storage: a bag's .mcap files read and written (the ``STORAGES['mcap']`` entry).
 
 ``msg_bridge.bags.mcap`` walks one file's records, bounded against corrupt and
-hostile bytes; this module turns a bag's files into the storage face the
+hostile bytes; ``McapBag`` turns a bag's files into the storage face the
 ``Reader`` talks to (``msg_bridge.bags.storage.BagStorage``): messages in
 log-time order across files, ``Records`` per chunk for the bulk decoders, the
 topics' schemas, the facts rebuilt from the files when there is no
 metadata.yaml, and the message count of each file from its index.
+``McapFileWriter`` writes one file for the ``Writer`` (``FileWriter``) with the
+``mcap`` package: profile ``ros2``, ``ros2msg`` schemas, chunked and indexed,
+and a ``rosbag2`` metadata record; after a failed disk it ends the file at the
+last byte known to be there.
 """
 
 from __future__ import annotations
@@ -14,10 +18,15 @@ import heapq
 import itertools
 import warnings
 from collections.abc import Iterator
+from contextlib import suppress
 from pathlib import Path
 
 import numpy as np
-from mcap.records import Schema
+import yaml
+from mcap.data_stream import RecordBuilder
+from mcap.records import Channel, DataEnd, Footer, Schema
+from mcap.writer import MCAP0_MAGIC, CompressionType
+from mcap.writer import Writer as McapWriter
 
 from msg_bridge.bags import metadata as bag_metadata
 from msg_bridge.bags.mcap import MESSAGE_HEADER, BagWarning, ChunkRef, McapFile
@@ -25,7 +34,10 @@ from msg_bridge.bags.metadata import BagMetadata, FileInfo, TopicInfo
 from msg_bridge.bags.records import BagMessage, Records, gather
 from msg_bridge.errors import BagError
 
-__all__ = ['McapBag']
+__all__ = ['COMPRESSIONS', 'McapBag', 'McapFileWriter']
+
+COMPRESSIONS = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4}
+LIBRARY = 'ros2_rl msg_bridge.bags'
 
 
 class McapBag:
@@ -103,6 +115,108 @@ class McapBag:
                 position += 1
             if heap:
                 yield heapq.heappop(heap)[2]
+
+
+def _end_of_file(records: list[Schema | Channel]) -> bytes:
+    """The schemas and channels again, DataEnd and a Footer without a summary (readers scan the data section).
+
+    The channels were written inside chunks; repeated at the top level, a reader
+    that looks for them there (as it does in a summary) finds them too.
+    """
+    builder = RecordBuilder()
+    for record in records:
+        record.write(builder)
+    DataEnd(data_section_crc=0).write(builder)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
+    return builder.end() + MCAP0_MAGIC
+
+
+class _Output:
+    """The .mcap file as the MCAP writer sees it; bytes counted, so ``tell`` makes no system call."""
+
+    def __init__(self, path: Path) -> None:
+        self._file = open(path, 'wb')
+        self.position = 0
+
+    def write(self, data: bytes) -> int:
+        self._file.write(data)
+        self.position += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self.position
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+class McapFileWriter:
+    """One .mcap file being written (``FileWriter`` for ``mcap``); a failed write raises OSError."""
+
+    def __init__(self, path: Path, compression: str, chunk_size: int) -> None:
+        self.path = path
+        self._stream = _Output(path)
+        try:
+            self._mcap = McapWriter(self._stream, chunk_size=chunk_size, compression=COMPRESSIONS[compression])
+            self._mcap.start(profile='ros2', library=LIBRARY)
+        except OSError:
+            self.abort()
+            path.unlink(missing_ok=True)
+            raise
+        self._channels: dict[str, int] = {}
+        self._records: dict[str, tuple[Schema, Channel]] = {}  # per topic, to end the file after a failure
+
+    @property
+    def position(self) -> int:
+        """Bytes handed to the file so far; it moves when a chunk goes out."""
+        return self._stream.position
+
+    def add_topic(self, topic: TopicInfo, definition: str) -> None:
+        encoded = definition.encode()
+        schema = self._mcap.register_schema(topic.type, 'ros2msg', encoded)
+        qos = yaml.safe_dump(topic.offered_qos_profiles, sort_keys=False, default_flow_style=False)
+        channel_metadata = {'offered_qos_profiles': qos, 'topic_type_hash': topic.type_description_hash}
+        channel = self._mcap.register_channel(topic.name, topic.serialization_format, schema, channel_metadata)
+        self._channels[topic.name] = channel
+        self._records[topic.name] = (Schema(schema, encoded, 'ros2msg', topic.type),
+                                     Channel(channel, topic.name, topic.serialization_format, channel_metadata,
+                                             schema))
+
+    def write(self, topic: str, data: bytes, log_time: int, publish_time: int, sequence: int) -> None:
+        self._mcap.add_message(self._channels[topic], log_time, data, publish_time, sequence)
+
+    def flush(self) -> None:
+        """Close the chunk in progress."""
+        self._mcap.flush()
+
+    def commit(self) -> int:
+        """Push what was written to the file; the offset up to which it is there."""
+        self._stream.flush()
+        return self._stream.tell()
+
+    def finish(self, metadata: BagMetadata) -> None:
+        """End the file: the bag's facts as rosbag2's metadata record, the summary and the footer."""
+        self._mcap.add_metadata('rosbag2', {
+            'serialized_metadata': bag_metadata.dump(metadata), 'ROS_DISTRO': metadata.ros_distro,
+        })
+        self._mcap.finish()
+        self._stream.close()
+
+    def abort(self) -> None:
+        """Let the file go after a failed write (flushing its buffer may fail again)."""
+        with suppress(OSError):
+            self._stream.close()
+
+    def end_at(self, offset: int, topics: list[str]) -> None:
+        """Cut the aborted file back to ``offset`` and end it there, with the schemas and channels of ``topics``."""
+        with open(self.path, 'r+b') as stream:
+            stream.truncate(offset)
+            stream.seek(offset)
+            kept = [name for name in topics if name in self._records]
+            stream.write(_end_of_file([record for name in kept for record in self._records[name]]))
 
 
 def _channel_ids(file: McapFile, topics: set[str] | None) -> set[int] | None:

@@ -1,15 +1,17 @@
-"""The rosbag2 bag writer: a directory with metadata.yaml and split, chunked MCAP files.
+"""The rosbag2 bag writer: a directory with metadata.yaml and split storage files (chunked MCAP by default).
 
 Kept apart from the reader (``msg_bridge.bags.reader``) so writing and reading can
-change independently; ``msg_bridge.bags`` re-exports ``Writer``.
+change independently; ``msg_bridge.bags`` re-exports ``Writer``. The writer owns
+what every bag has (metadata.yaml, counts, splits, a failed disk); the files are
+written by the storage it is given (``msg_bridge.bags.storage``).
 No ROS import: data goes in as CDR bytes.
 
 A full or failing disk must not cost what was already written. The writer
 remembers what has surely reached the file (the offset after the last chunk it
 pushed out, and the counts up to there) and keeps a small reserve file in the
 bag directory. When a write fails (ENOSPC, EIO, EFBIG, ...) it frees the
-reserve, cuts the .mcap file back to that offset, ends it with a footer (so
-rosbags and our reader both open it), writes ``metadata.yaml`` for exactly
+reserve, cuts the storage file back to that offset, ends it there (for MCAP a
+footer, so rosbags and our reader both open it), writes ``metadata.yaml`` for exactly
 those messages, and raises one BagError that says so; it takes no more.
 """
 
@@ -21,23 +23,19 @@ from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
 
-import yaml
-from mcap.data_stream import RecordBuilder
-from mcap.records import Channel, DataEnd, Footer, Schema
-from mcap.writer import MCAP0_MAGIC, CompressionType
-from mcap.writer import Writer as McapWriter
-
 from msg_bridge.bags import metadata as bag_metadata
 from msg_bridge.bags.metadata import METADATA_FILE, BagMetadata, FileInfo, TopicInfo
 from msg_bridge.bags.schema import message_definition, type_hash
+from msg_bridge.bags.storage import STORAGES, FileWriter, storage_named
 from msg_bridge.errors import BagError
 from msg_bridge.outputs import describe_write_error
 
 __all__ = ['Writer', 'COMPRESSIONS']
 
-COMPRESSIONS = {'none': CompressionType.NONE, 'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4}
+DEFAULT_STORAGE = 'mcap'
+COMPRESSIONS = STORAGES[DEFAULT_STORAGE].compressions
+"""The compressions of the default storage (the recorder's choices)."""
 ROS_DISTRO = 'jazzy'
-LIBRARY = 'ros2_rl msg_bridge.bags'
 RESERVE_FILE = '.ros2_rl-reserve'
 RESERVE_BYTES = 256 << 10
 """Room kept for ending a bag on a full disk: a footer and metadata.yaml (a few kB per topic or file)."""
@@ -49,42 +47,6 @@ def _copy(metadata: BagMetadata) -> BagMetadata:
                                files=[dataclasses.replace(f) for f in metadata.files])
 
 
-def _end_of_file(records: list[Schema | Channel]) -> bytes:
-    """The schemas and channels again, DataEnd and a Footer without a summary (readers scan the data section).
-
-    The channels were written inside chunks; repeated at the top level, a reader
-    that looks for them there (as it does in a summary) finds them too.
-    """
-    builder = RecordBuilder()
-    for record in records:
-        record.write(builder)
-    DataEnd(data_section_crc=0).write(builder)
-    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(builder)
-    return builder.end() + MCAP0_MAGIC
-
-
-class _Output:
-    """The .mcap file as the MCAP writer sees it; bytes counted, so ``tell`` makes no system call."""
-
-    def __init__(self, path: Path) -> None:
-        self._file = open(path, 'wb')
-        self.position = 0
-
-    def write(self, data: bytes) -> int:
-        self._file.write(data)
-        self.position += len(data)
-        return len(data)
-
-    def tell(self) -> int:
-        return self.position
-
-    def flush(self) -> None:
-        self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()
-
-
 class Writer:
     """Write a rosbag2 bag directory; a context manager, closed (metadata written) on exit.
 
@@ -93,28 +55,31 @@ class Writer:
     exactly that), and ``error`` says so.
 
     :param path: the bag directory; it must not exist or be empty (a bag is never overwritten).
-    :param compression: chunk compression, ``zstd``, ``lz4`` or ``none``.
-    :param max_file_size: start a new .mcap file once one reaches this many bytes (0: never).
-    :param max_duration: start a new .mcap file once one spans this many seconds (0: never).
+    :param storage: a name in ``STORAGES`` whose entry has a writer.
+    :param compression: chunk compression, one of the storage's (MCAP: ``zstd``, ``lz4`` or ``none``).
+    :param max_file_size: start a new storage file once one reaches this many bytes (0: never).
+    :param max_duration: start a new storage file once one spans this many seconds (0: never).
     """
 
-    def __init__(self, path: str | Path, *, compression: str = 'zstd', chunk_size: int = 1 << 20,
-                 max_file_size: int = 0, max_duration: float = 0.0,
+    def __init__(self, path: str | Path, *, storage: str = DEFAULT_STORAGE, compression: str = 'zstd',
+                 chunk_size: int = 1 << 20, max_file_size: int = 0, max_duration: float = 0.0,
                  custom_data: dict[str, str] | None = None) -> None:
-        if compression not in COMPRESSIONS:
-            raise BagError(f'{path}: compression {compression!r} unknown; use one of {", ".join(COMPRESSIONS)}')
+        self._storage = storage_named(storage, path)
+        if self._storage.writer is None:
+            raise BagError(f'{path}: storage {storage!r} is read-only; bags are written as mcap')
+        if compression not in self._storage.compressions:
+            raise BagError(f'{path}: compression {compression!r} unknown; '
+                           f'use one of {", ".join(self._storage.compressions)}')
         self.path = Path(path)
         self.compression = compression
         self.chunk_size = chunk_size
         self.max_file_size = max_file_size
         self.max_duration_ns = int(max_duration * 1e9)
-        self.metadata = BagMetadata(custom_data=dict(custom_data or {}), ros_distro=ROS_DISTRO)
+        self.metadata = BagMetadata(storage_identifier=storage, custom_data=dict(custom_data or {}),
+                                    ros_distro=ROS_DISTRO)
         self._topics: dict[str, TopicInfo] = {}
         self._definitions: dict[str, str] = {}
-        self._channels: dict[str, int] = {}
-        self._records: dict[str, tuple[Schema, Channel]] = {}  # per topic, as in the current file
-        self._mcap: McapWriter | None = None
-        self._stream: _Output | None = None
+        self._out: FileWriter | None = None
         self._file: FileInfo | None = None
         self._file_end = 0
         self._committed = _copy(self.metadata)
@@ -161,34 +126,18 @@ class Writer:
             raise self.error from None
 
     def _open_file(self) -> None:
-        name = f'{self.path.name}_{len(self.metadata.files)}.mcap'
+        name = f'{self.path.name}_{len(self.metadata.files)}{self._storage.suffix}'
         self._file = FileInfo(name)
-        self._stream = _Output(self.path / name)
-        self._mcap = McapWriter(self._stream, chunk_size=self.chunk_size,
-                                compression=COMPRESSIONS[self.compression])
-        self._mcap.start(profile='ros2', library=LIBRARY)
+        self._out = self._storage.writer(self.path / name, self.compression, self.chunk_size)
         self.metadata.files.append(self._file)
-        self._channels = {}
         for topic in self._topics.values():
-            self._register(topic)
+            self._out.add_topic(topic, self._definitions[topic.name])
         self._commit()
 
     def _commit(self) -> None:
-        """Push what the MCAP writer has written to the file, and remember it as safe."""
-        self._stream.flush()
-        self._committed_offset = self._stream.tell()
+        """Push what the storage has written to the file, and remember it as safe."""
+        self._committed_offset = self._out.commit()
         self._committed = _copy(self.metadata)
-
-    def _register(self, topic: TopicInfo) -> None:
-        definition = self._definitions[topic.name].encode()
-        schema = self._mcap.register_schema(topic.type, 'ros2msg', definition)
-        qos = yaml.safe_dump(topic.offered_qos_profiles, sort_keys=False, default_flow_style=False)
-        channel_metadata = {'offered_qos_profiles': qos, 'topic_type_hash': topic.type_description_hash}
-        channel = self._mcap.register_channel(topic.name, topic.serialization_format, schema, channel_metadata)
-        self._channels[topic.name] = channel
-        self._records[topic.name] = (Schema(schema, definition, 'ros2msg', topic.type),
-                                     Channel(channel, topic.name, topic.serialization_format, channel_metadata,
-                                             schema))
 
     def add_topic(self, name: str, type_name: str, qos_profiles: list[dict] | None = None,
                   definition: str | None = None) -> None:
@@ -207,7 +156,7 @@ class Writer:
         self._topics[name] = topic
         self.metadata.topics.append(topic)
         with self._disk():
-            self._register(topic)
+            self._out.add_topic(topic, self._definitions[name])
 
     @property
     def topics(self) -> dict[str, TopicInfo]:
@@ -221,19 +170,18 @@ class Writer:
             raise BagError(f'{self.path}: topic {topic} was not added; call add_topic first')
         if self._file.message_count and self._due_split(log_time):
             self.split()
-        position = self._stream.position
+        position = self._out.position
         try:  # not `with self._disk()`: this is the per-message path
-            self._mcap.add_message(self._channels[topic], log_time, data,
-                                   log_time if publish_time is None else publish_time, sequence)
+            self._out.write(topic, data, log_time, log_time if publish_time is None else publish_time, sequence)
             self._count(topic, log_time)
-            if self._stream.position != position:  # a chunk went out, this message in it
+            if self._out.position != position:  # a chunk went out, this message in it
                 self._commit()
         except OSError as error:
             self._fail(error)
             raise self.error from None
 
     def _due_split(self, log_time: int) -> bool:
-        if self.max_file_size and self._stream.tell() >= self.max_file_size:
+        if self.max_file_size and self._out.position >= self.max_file_size:
             return True
         return bool(self.max_duration_ns) and log_time - self._file.starting_time >= self.max_duration_ns
 
@@ -258,25 +206,21 @@ class Writer:
         """Close the chunk in progress and push it to the file, so a crash after this loses nothing."""
         self._check_open()
         with self._disk():
-            self._mcap.flush()
+            self._out.flush()
             self._commit()
 
     def split(self) -> None:
-        """Close the current .mcap file and continue in a new one."""
+        """Close the current storage file and continue in a new one."""
         self._check_open()
         with self._disk():
             self._close_file()
             self._open_file()
 
     def _close_file(self) -> None:
-        self._mcap.flush()
+        self._out.flush()
         self._commit()
-        self._mcap.add_metadata('rosbag2', {
-            'serialized_metadata': bag_metadata.dump(self.metadata), 'ROS_DISTRO': ROS_DISTRO,
-        })
-        self._mcap.finish()
-        self._stream.close()
-        self._stream = None
+        self._out.finish(self.metadata)
+        self._out = None
         self._committed = _copy(self.metadata)
 
     def close(self) -> None:
@@ -324,17 +268,11 @@ class Writer:
 
     def _end_file(self) -> None:
         """End the file being written at its last committed offset (or remove it if nothing was)."""
-        if self._stream is None:  # it was finished; what failed came after it
+        if self._out is None:  # it was finished; what failed came after it
             return
-        with suppress(OSError):
-            self._stream.close()  # flushing its buffer may fail again; the file is cut back below
-        self._stream = None
-        path = self.path / self._file.path
+        out, self._out = self._out, None
+        out.abort()  # the file is cut back below
         if self._file.path not in self._committed.relative_file_paths:  # not even its header got out
-            path.unlink(missing_ok=True)
+            (self.path / self._file.path).unlink(missing_ok=True)
             return
-        with open(path, 'r+b') as stream:
-            stream.truncate(self._committed_offset)
-            stream.seek(self._committed_offset)
-            committed = [topic.name for topic in self._committed.topics if topic.name in self._records]
-            stream.write(_end_of_file([record for name in committed for record in self._records[name]]))
+        out.end_at(self._committed_offset, [topic.name for topic in self._committed.topics])
