@@ -8,6 +8,8 @@ the other hosts named in ROS_STATIC_PEERS: no multicast crosses the links.
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from netns import TestNetwork
@@ -16,7 +18,7 @@ from msg_bridge.bags import read_steps
 from msg_bridge.config import parameter_arguments
 from rl_agent.algorithms.planning import greedy
 from rl_agent.policy_file import load_arrays
-from rl_agent.processes import NodeProcess, executable
+from rl_agent.processes import NodeProcess, executable, wait_until
 from rl_env_sim.envs.hallway import RIGHT
 
 ENV_HOSTS = 3
@@ -39,6 +41,12 @@ def node_on(host, name: str, parameters: dict, environment, log_dir) -> NodeProc
     return NodeProcess(host.command(arguments), environment, log_dir / f'{name}_{host.namespace}.log')
 
 
+def envs_counted(recorder: NodeProcess) -> int:
+    """How many envs the recorder counts gaps for: it logs its env ranges each time an env node joins."""
+    lines = re.findall(r'counting gaps of step rows in envs (.*) of ', recorder.output())
+    return sum(int(stop) - int(start) for start, stop in re.findall(r'\[(\d+), (\d+)\)', lines[-1])) if lines else 0
+
+
 @pytest.mark.slow
 def test_one_learner_trains_from_env_nodes_on_three_hosts(tmp_path, ros_env):
     nodes: list[NodeProcess] = []
@@ -48,12 +56,17 @@ def test_one_learner_trains_from_env_nodes_on_three_hosts(tmp_path, ros_env):
         learner_host = hosts[-1]
         try:
             bag = tmp_path / 'bag'
-            nodes.append(node_on(learner_host, 'recorder', {'output': str(bag)}, environment, tmp_path))
+            recorder = node_on(learner_host, 'recorder', {'output': str(bag)}, environment, tmp_path)
+            nodes.append(recorder)
             for number, host in enumerate(hosts[:ENV_HOSTS]):
                 nodes.append(node_on(host, 'env_sim', {
                     'env': 'hallway', 'num_envs': ENVS_PER_HOST, 'first_env_index': number * ENVS_PER_HOST,
                     'seed': number,
                 }, environment, tmp_path))
+            # The learner stops at max_steps summed over hosts: it starts once every host is discovered,
+            # so a host found late cannot be left with a few steps.
+            wait_until(lambda: envs_counted(recorder) == ENV_HOSTS * ENVS_PER_HOST, timeout=60,
+                       what='the recorder hearing every env node')
             learner = node_on(learner_host, 'learner', {
                 'policy_path': str(tmp_path / 'policy'), 'max_steps': 60_000, 'epsilon_decay_steps': 30_000,
             }, environment, tmp_path)
