@@ -16,7 +16,8 @@ import pytest
 from bounded import run_python
 
 ROS_PREFIXES = ('rclpy', 'std_msgs', 'rosidl', 'rpyutils', 'rmw')
-PURE = ['msg_bridge.contract', 'msg_bridge.transitions', 'msg_bridge.spec', 'rl_agent.algorithms', 'rl_env_sim.envs']
+PURE = ['msg_bridge.contract', 'msg_bridge.transitions', 'msg_bridge.spec', 'rl_agent.algorithms',
+        'rl_agent.evaluation', 'rl_env_sim.envs', 'rl_env_sim.session']
 CHILD = '''
 import importlib, json, sys, traceback
 
