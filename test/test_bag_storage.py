@@ -14,7 +14,7 @@ from msg_bridge.errors import BagError
 
 def test_bag_storage_registry_names_mcap_by_identifier_and_suffix(tmp_path):
     path = write_bag(tmp_path / 'run', step_rows(4))
-    assert list(STORAGES) == ['mcap'] and STORAGES['mcap'].suffix == '.mcap'
+    assert STORAGES['mcap'].name == 'mcap' and STORAGES['mcap'].suffix == '.mcap'
     with Reader(path) as reader:
         assert reader.metadata().storage_identifier == 'mcap'
         assert reader.paths == [path / 'run_0.mcap']
