@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 from rl_agent.algorithms import ALGORITHMS  # noqa: E402
 from rl_agent.evaluation import BanditRun, play  # noqa: E402
 from rl_env_sim.envs import make_env  # noqa: E402
-from rl_env_sim.session import describe  # noqa: E402
+from rl_env_sim.session import describe_env  # noqa: E402
 
 TESTBED = {'epsilon_greedy': 'epsilon-greedy, epsilon = 0.1', 'ucb1': 'UCB1, c = 1',
            'thompson': 'Thompson sampling, N(0, 1) prior'}
@@ -43,7 +43,7 @@ def run(algorithm: str, env_name: str, runs: int, steps: int, seed: int) -> tupl
     """One strategy on ``runs`` problems; returns the run and its wall time."""
     env = make_env(env_name, runs, max_episode_steps=steps)
     entry = ALGORITHMS[algorithm]
-    agent = entry.build(describe(env), entry.config(seed=seed))
+    agent = entry.build(describe_env(env), entry.config(seed=seed))
     start = time.perf_counter()
     result = play(env, agent, steps, seed)
     return result, time.perf_counter() - start

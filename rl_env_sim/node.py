@@ -38,7 +38,7 @@ from msg_bridge.node_main import run_node
 from msg_bridge.params import declare_config
 from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_TOPIC, GROUND_TRUTH_TOPIC, STEP_TOPIC, latched_qos, stream_qos
 from rl_env_sim.envs import make_env
-from rl_env_sim.session import EnvSession, describe
+from rl_env_sim.session import EnvSession, describe_env
 
 __all__ = ['EnvSimConfig', 'EnvSimNode', 'main']
 
@@ -80,7 +80,8 @@ class EnvSimNode(Node):
         env = make_env(config.env, config.num_envs, config.max_episode_steps or None, config.options())
         first_episode = time.time_ns() // 1000  # unique (env, episode) keys across restarts
         self.session = EnvSession(env, config.seed, config.first_env_index, first_episode)
-        self.info = describe(env, first_env_index=config.first_env_index, seed=config.seed, options=config.options())
+        self.info = describe_env(env, first_env_index=config.first_env_index, seed=config.seed,
+                                 options=config.options())
         self.drops = DropCounter(self.get_logger().warning)
         self.step_publisher = self.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos(config.qos_depth))
         self.info_publisher = self.create_publisher(String, ENV_INFO_TOPIC, latched_qos())

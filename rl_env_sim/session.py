@@ -23,11 +23,11 @@ import numpy as np
 from msg_bridge.contract import ActionBatch, EnvInfo, StepBatch
 from rl_env_sim.envs import BatchEnv
 
-__all__ = ['EnvSession', 'SessionStats', 'describe']
+__all__ = ['EnvSession', 'SessionStats', 'describe_env']
 
 
-def describe(env: BatchEnv, *, first_env_index: int = 0, seed: int | None = None,
-             options: dict | None = None) -> EnvInfo:
+def describe_env(env: BatchEnv, *, first_env_index: int = 0, seed: int | None = None,
+                 options: dict | None = None) -> EnvInfo:
     """The description an env node announces for ``env``: what a learner builds its agent from.
 
     One place for it, so the node, the in-process tests and the benchmarks

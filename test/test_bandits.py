@@ -15,7 +15,7 @@ from rl_agent.algorithms.bandits import LinUcb, LinUcbConfig
 from rl_agent.evaluation import play
 from rl_agent.policy_file import load_arrays, restore, save_arrays
 from rl_env_sim.envs import make_env
-from rl_env_sim.session import describe
+from rl_env_sim.session import describe_env
 
 BERNOULLI_MEANS = [0.1, 0.3, 0.5, 0.7, 0.9]
 
@@ -24,7 +24,7 @@ def run(algorithm: str, env_name: str, runs: int, steps: int, seed: int = 1, see
     """Play one registered strategy on ``runs`` independent problems; returns the env and the run."""
     env = make_env(env_name, runs, max_episode_steps=steps)
     entry = ALGORITHMS[algorithm]
-    agent = entry.build(describe(env), entry.config(seed=seed_of_agent, **config))
+    agent = entry.build(describe_env(env), entry.config(seed=seed_of_agent, **config))
     return env, play(env, agent, steps, seed)
 
 
@@ -115,10 +115,10 @@ def test_linucb_sherman_morrison_matches_a_direct_ridge_solve():
 def saved_and_restored(tmp_path, algorithm: str, env, pulls: int, seed: int) -> tuple:
     """An agent after ``pulls`` batch steps, and a fresh one restored from its policy file."""
     entry = ALGORITHMS[algorithm]
-    agent = entry.build(describe(env), entry.config())
+    agent = entry.build(describe_env(env), entry.config())
     play(env, agent, pulls, seed=seed)
     save_arrays(tmp_path / algorithm, agent.state(), policy_metadata(algorithm, agent))
-    fresh = entry.build(describe(env), entry.config())
+    fresh = entry.build(describe_env(env), entry.config())
     restore(fresh, tmp_path / algorithm, algorithm)
     return agent, fresh
 

@@ -23,7 +23,7 @@ from rl_agent.algorithms.fitted_q import FittedQAgent, FittedQConfig
 from rl_agent.evaluation import run_loop
 from rl_agent.policy_file import MAX_METADATA_BYTES, MAX_POLICY_BYTES, load_arrays, restore, save_arrays
 from rl_env_sim.envs import make_env
-from rl_env_sim.session import describe
+from rl_env_sim.session import describe_env
 
 ENVS = {'q_learning': 'hallway', 'model_based': 'hallway', 'policy_search': 'hallway', 'q_approx': 'hallway',
         'epsilon_greedy': 'bernoulli_bandit', 'ucb1': 'bernoulli_bandit', 'thompson': 'bernoulli_bandit',
@@ -36,14 +36,14 @@ def trained(algorithm: str, steps: int = 600):
     """An agent of ``algorithm`` after ``steps`` env steps on its env, through the nodes' in-process loop."""
     env = make_env(ENVS[algorithm], 4)
     entry = ALGORITHMS[algorithm]
-    agent = entry.build(describe(env), entry.config(**CONFIG.get(algorithm, {})))
+    agent = entry.build(describe_env(env), entry.config(**CONFIG.get(algorithm, {})))
     run_loop(agent, env, steps=steps, seed=1)
     return agent, env
 
 
 def fresh(algorithm: str, env):
     entry = ALGORITHMS[algorithm]
-    return entry.build(describe(env), entry.config(**CONFIG.get(algorithm, {})))
+    return entry.build(describe_env(env), entry.config(**CONFIG.get(algorithm, {})))
 
 
 @pytest.mark.parametrize('algorithm', sorted(ALGORITHMS))
@@ -60,7 +60,7 @@ def test_policy_file_of_every_algorithm_loads_back_and_acts_the_same(tmp_path, a
 def test_every_agent_offers_exactly_the_faces_its_registry_entry_declares(algorithm):
     env = make_env(ENVS[algorithm], 2)
     entry = ALGORITHMS[algorithm]
-    agent = build_agent(algorithm, describe(env), entry.config(**CONFIG.get(algorithm, {})))
+    agent = build_agent(algorithm, describe_env(env), entry.config(**CONFIG.get(algorithm, {})))
     for feature in (ReplayLearner, Explores):
         assert entry.offers(feature) == isinstance(agent, feature), feature.__name__
 
@@ -70,7 +70,7 @@ def test_an_entry_declaring_a_face_its_agent_lacks_is_refused_when_built(monkeyp
     replayed = AlgorithmEntry(ucb1.config, ucb1.build, frozenset({ReplayLearner}))
     monkeypatch.setitem(ALGORITHMS, 'ucb1_replayed', replayed)
     with pytest.raises(TypeError, match=r"algorithm 'ucb1_replayed' declares ReplayLearner"):
-        build_agent('ucb1_replayed', describe(make_env('bernoulli_bandit', 2)), ucb1.config())
+        build_agent('ucb1_replayed', describe_env(make_env('bernoulli_bandit', 2)), ucb1.config())
 
 
 def saved(tmp_path, algorithm: str, **changes) -> tuple:
@@ -246,7 +246,7 @@ def test_evaluation_of_a_bad_policy_file_is_one_line_and_exit_2(tmp_path, capsys
     agent, env = trained('q_learning', steps=50)
     table = agent.state()['q_values'].copy()
     table[0, 0] = np.nan
-    metadata = {**policy_metadata('q_learning', agent), 'env': describe(env).__dict__}
+    metadata = {**policy_metadata('q_learning', agent), 'env': describe_env(env).__dict__}
     save_arrays(tmp_path / 'policy', {'q_values': table}, metadata)
     assert evaluation.main([str(tmp_path / 'policy')]) == 2
     errors = capsys.readouterr().err.strip().splitlines()
