@@ -39,8 +39,9 @@ from mushroom_rl.utils.spaces import Box, Discrete
 from sklearn.ensemble import ExtraTreesRegressor
 
 from msg_bridge.transitions import Transitions, pair_rows
-from rl_agent.algorithms.fitted_q import FittedQConfig, collect_rows, fitted_q_iteration, monte_carlo_returns
+from rl_agent.algorithms.fitted_q import FittedQConfig, fitted_q_iteration
 from rl_agent.algorithms.planning import evaluate_policy, start_value, value_iteration
+from rl_agent.rollouts import collect_rows, monte_carlo_returns
 from rl_env_sim.envs import make_env
 
 RESULTS = Path(__file__).parent / 'results' / 'fitted_q.json'

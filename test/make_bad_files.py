@@ -53,7 +53,7 @@ BAD_TYPES = {'type_os': 'os/msg/Path', 'type_antigravity': 'antigravity/msg/X', 
 
 def good_rows(seed: int = 3) -> tuple[np.ndarray, EnvInfo]:
     """Step rows of a random policy on FrozenLake 4x4 (``NUM_ENVS`` envs), and its env description."""
-    from rl_agent.algorithms.fitted_q import collect_rows
+    from rl_agent.rollouts import collect_rows
     from rl_env_sim.envs import make_env
 
     env = make_env('FrozenLake-v1', NUM_ENVS)

@@ -18,16 +18,15 @@ from rl_agent.algorithms.fitted_q import (
     FittedQAgent,
     FittedQConfig,
     check_transitions,
-    collect_rows,
     episode_returns,
     fitted_q_evaluation,
     fitted_q_iteration,
     merge_datasets,
-    monte_carlo_returns,
     q_function,
     split_by_episode,
 )
 from rl_agent.algorithms.planning import evaluate_policy, start_value, value_iteration
+from rl_agent.rollouts import collect_rows, monte_carlo_returns
 from rl_env_sim.envs import make_env
 
 

@@ -19,8 +19,8 @@ import pytest
 from msg_bridge import bags as bag
 from msg_bridge.bags.schema import encode_float64_multiarray, encode_string
 from msg_bridge.codec import EnvInfo, step_columns_label
-from rl_agent.algorithms.fitted_q import collect_rows
 from rl_agent.fitted_q_cli import load_policy, main
+from rl_agent.rollouts import collect_rows
 from rl_env_sim.envs import make_env
 
 STEP_TYPE = 'std_msgs/msg/Float64MultiArray'
@@ -84,7 +84,7 @@ def test_fitted_q_cli_cliff_walking_bag_is_optimal(tmp_path):
     assert main(['evaluate', str(tmp_path / 'fit'), '--episodes', '4']) == 0
     # The greedy return on the sim env: 13 steps of -1 along the cliff.
     agent, _ = load_policy(tmp_path / 'fit')
-    from rl_agent.algorithms.fitted_q import monte_carlo_returns
+    from rl_agent.rollouts import monte_carlo_returns
 
     returns = monte_carlo_returns(make_env('CliffWalking-v1', 4), lambda o: agent.act(o, explore=False), 4, 0.99, 0)
     assert returns['mc/mean_return'] == -13.0
@@ -161,8 +161,8 @@ def test_fitted_q_cli_taxi_bag_reaches_95_percent_of_optimal_return(tmp_path):
     train(tmp_path, bags, '--iterations', '500')
     agent, _ = load_policy(tmp_path / 'fit')
     model = make_env('Taxi-v4', 1).model
-    from rl_agent.algorithms.fitted_q import monte_carlo_returns
     from rl_agent.algorithms.planning import value_iteration
+    from rl_agent.rollouts import monte_carlo_returns
 
     optimal = value_iteration(model.transition_matrix(), model.expected_reward(), 0.99).q_values
 

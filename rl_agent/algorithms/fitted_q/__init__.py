@@ -4,8 +4,8 @@
 arrays (served without scikit-learn); ``regressors`` what fits them;
 ``datasets`` checks, merges and splits the data by episode; ``backup`` is the
 one Bellman backup loop FQI and FQE share; ``agent`` the learner node's
-face; ``checks`` validates a saved Q's arrays; ``rollouts`` makes in-process
-data and Monte-Carlo returns on a sim env. No ROS import here.
+face; ``checks`` validates a saved Q's arrays. In-process data and
+Monte-Carlo returns on a sim env are ``rl_agent.rollouts``. No ROS import here.
 """
 
 from __future__ import annotations
@@ -28,11 +28,9 @@ from rl_agent.algorithms.fitted_q.datasets import (
 )
 from rl_agent.algorithms.fitted_q.qfunctions import QFunction, q_function
 from rl_agent.algorithms.fitted_q.regressors import Regressor, make_regressor
-from rl_agent.algorithms.fitted_q.rollouts import collect_rows, monte_carlo_returns
 
 __all__ = [
     'REGRESSORS', 'FittedQConfig', 'QFunction', 'Regressor', 'IterationRecord', 'FitResult',
     'check_transitions', 'merge_datasets', 'split_by_episode', 'episode_starts', 'episode_returns',
-    'make_regressor', 'q_function', 'check_q_arrays', 'fitted_q_iteration', 'fitted_q_evaluation', 'collect_rows',
-    'monte_carlo_returns', 'FittedQAgent',
+    'make_regressor', 'q_function', 'check_q_arrays', 'fitted_q_iteration', 'fitted_q_evaluation', 'FittedQAgent',
 ]
