@@ -67,8 +67,10 @@ def test_one_learner_trains_from_env_nodes_on_three_hosts(tmp_path, ros_env):
             # so a host found late cannot be left with a few steps.
             wait_until(lambda: envs_counted(recorder) == ENV_HOSTS * ENVS_PER_HOST, timeout=60,
                        what='the recorder hearing every env node')
+            # 24,000 steps: in-process (run_loop, 24 envs, decay over half) seeds 0-19 all end greedy RIGHT at
+            # state 0, with the same Q as after 60,000.
             learner = node_on(learner_host, 'learner', {
-                'policy_path': str(tmp_path / 'policy'), 'max_steps': 60_000, 'epsilon_decay_steps': 30_000,
+                'policy_path': str(tmp_path / 'policy'), 'max_steps': 24_000, 'epsilon_decay_steps': 12_000,
             }, environment, tmp_path)
             nodes.append(learner)
             learner.wait_for(r'training done after \d+ steps', timeout=240)
