@@ -9,6 +9,7 @@ left behind.
 
 from __future__ import annotations
 
+import fcntl
 import itertools
 import os
 import random
@@ -17,24 +18,63 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import IO
 
 from msg_bridge.config import parameter_arguments
 
-__all__ = ['NodeProcess', 'wait_until', 'executable', 'local_ros_environment']
+__all__ = ['claim_domain', 'release_domain', 'NodeProcess', 'wait_until', 'executable', 'local_ros_environment']
+
+
+DOMAIN_LOCKS = Path(tempfile.gettempdir()) / 'ros2_rl-domains'
+_claimed: dict[int, IO[str]] = {}
+
+
+def claim_domain(first: int | None = None) -> int:
+    """A DDS domain (1-100) that no other process on this machine has claimed, held until released or exit.
+
+    Two test runs, or a test run and a benchmark, on one machine would otherwise meet
+    on a domain drawn alike and hear each other's nodes. The claim is an flock on a file
+    per domain, so the kernel drops it when the process ends, however it ends.
+
+    :param first: the domain to try first (the next ones follow); random when None.
+    """
+    DOMAIN_LOCKS.mkdir(exist_ok=True)
+    start = random.randrange(100) if first is None else first
+    for offset in range(100):
+        domain = 1 + (start + offset) % 100
+        if domain in _claimed:
+            continue
+        handle = open(DOMAIN_LOCKS / f'{domain}.lock', 'w')  # held open: the lock lives with it
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            continue
+        _claimed[domain] = handle
+        return domain
+    raise RuntimeError(f'all 100 DDS domains are claimed by processes on this machine ({DOMAIN_LOCKS})')
+
+
+def release_domain(domain: int) -> None:
+    """Give back a domain ``claim_domain`` returned."""
+    handle = _claimed.pop(domain, None)
+    if handle is not None:
+        handle.close()
 
 
 def local_ros_environment(fresh_domain: bool = False) -> dict[str, str]:
     """The environment for nodes started from here: DDS kept on this machine.
 
-    :param fresh_domain: a random domain even when ROS_DOMAIN_ID is set (a
+    :param fresh_domain: a domain of its own even when ROS_DOMAIN_ID is set (a
         benchmark must not meet other nodes); else only when it is unset.
     """
     environment = dict(os.environ)
     if fresh_domain or 'ROS_DOMAIN_ID' not in environment:
-        environment['ROS_DOMAIN_ID'] = str(random.randint(1, 100))
+        environment['ROS_DOMAIN_ID'] = str(claim_domain())
     environment.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     environment.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
     environment['PYTHONUNBUFFERED'] = '1'

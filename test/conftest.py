@@ -10,12 +10,14 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from launch import NodeProcess, ros_environment  # noqa: E402
+from launch import NodeProcess, release_domain, ros_environment  # noqa: E402
 
 
 @pytest.fixture
-def ros_env() -> dict[str, str]:
-    return ros_environment()
+def ros_env():
+    environment = ros_environment()
+    yield environment
+    release_domain(int(environment['ROS_DOMAIN_ID']))
 
 
 @pytest.fixture

@@ -10,17 +10,17 @@ from __future__ import annotations
 import itertools
 import os
 
-from rl_agent.processes import NodeProcess, executable, wait_until
+from rl_agent.processes import NodeProcess, claim_domain, executable, release_domain, wait_until
 
-__all__ = ['ros_environment', 'executable', 'NodeProcess', 'wait_until']
+__all__ = ['ros_environment', 'release_domain', 'executable', 'NodeProcess', 'wait_until']
 
 _domains = itertools.count()
 
 
 def ros_environment() -> dict[str, str]:
-    """The environment for one test's nodes: a domain of its own, loopback discovery only."""
+    """The environment for one test's nodes: a domain of its own (claimed on this machine), loopback only."""
     environment = dict(os.environ)
-    environment['ROS_DOMAIN_ID'] = str(1 + (os.getpid() * 7 + next(_domains)) % 100)
+    environment['ROS_DOMAIN_ID'] = str(claim_domain(os.getpid() * 7 + next(_domains)))
     environment['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     environment['RMW_IMPLEMENTATION'] = 'rmw_fastrtps_cpp'
     environment['PYTHONUNBUFFERED'] = '1'
