@@ -10,8 +10,9 @@ D3RLPY_VENV := bench/.venv-d3rlpy
 D3RLPY_STAMP := $(D3RLPY_VENV)/.installed
 
 export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
-# pytest-xdist workers for `make test`: the suite's nodes are separate processes on their own DDS domains
-TEST_WORKERS ?= 2
+# pytest-xdist workers for `make test` (work stealing): the suite's nodes are separate processes on their own DDS domains,
+# mostly waiting on DDS, so three workers keep two cores busy
+TEST_WORKERS ?= 3
 
 .PHONY: demo test lint bench clean
 
@@ -26,7 +27,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -n $(TEST_WORKERS)
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist worksteal
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -14,12 +15,19 @@ from node_processes import NodeProcess, release_domain, ros_environment  # noqa:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Longest first: the soak, then the other slow tests, then the quick ones, which fill the end.
+    """Each xdist worker's share longest first: the soak, then the other slow tests, then the quick ones.
 
-    With two pytest-xdist workers this keeps one long test from running alone at the end.
-    The sort is stable, so every worker collects the same order, as xdist requires.
+    ``make test`` runs pytest-xdist's work-stealing scheduler, which hands worker ``i`` the ``i``-th
+    contiguous slice of this order and lets an idle worker steal the tail of the busiest one's queue.
+    So the longest-first order is dealt round-robin into one pile per worker (the smaller piles first,
+    as the scheduler cuts the slices): every worker starts on its share of the long tests and ends on
+    quick ones, and what is stolen at the end is quick. The order depends only on the collection and
+    the worker count, so every worker collects the same order, as xdist requires.
     """
     items.sort(key=lambda item: (item.get_closest_marker('soak') is None, item.get_closest_marker('slow') is None))
+    workers = int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1'))
+    piles = [items[worker::workers] for worker in range(workers)]
+    items[:] = [item for pile in reversed(piles) for item in pile]
 
 
 @pytest.fixture
