@@ -35,8 +35,7 @@ __all__ = ['RosVectorEnv', 'RosEnv', 'spaces_of', 'call_asking_again']
 
 MAX_SEED = 2**63 - 1
 ASK_AGAIN_AFTER = 2.0
-"""Seconds after which an unanswered reset is asked again (a server may drop a reply to a client it has not
-matched yet); a second reset is only sent while the first has had no reply."""
+"""Seconds after which an unanswered reset is asked again (a server may drop a reply to a client not yet matched)."""
 
 
 def call_asking_again(client, request, spin_once: Callable[[], None], timeout: float, what: str):
@@ -215,11 +214,14 @@ class RosVectorEnv(VectorEnv):
                              f'({heard}): pass first_env_index to choose one')
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        """New episodes in every env through the env node's ``~/reset``.
+        """New episodes in every env through the env node's ``~/reset``; non-empty ``options`` are refused.
 
         With ``seed``, the env node's ``reset_seed`` parameter is set first, so that reset draws from
         ``seed`` as a Gymnasium env's ``reset(seed=...)`` does (the same seed, the same episodes).
         """
+        if options:
+            raise ValueError(f'reset(options={options!r}): an env node resets through a Trigger service, which '
+                             'takes no options')
         super().reset(seed=seed)
         link = self.link
         service = link.name(link.reset_name)

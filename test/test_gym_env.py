@@ -124,7 +124,7 @@ def test_gym_env_without_an_env_node_is_a_timeout_naming_the_topic(ros_domain):
         RosVectorEnv(timeout=1.0)
 
 
-def test_gym_env_an_action_or_seed_outside_its_range_is_a_value_error_and_nothing_is_sent(launch, ros_domain):
+def test_gym_env_an_action_seed_or_option_it_cannot_honour_is_a_value_error_and_nothing_is_sent(launch, ros_domain):
     env_sim = launch('env_sim', {'env': 'hallway', 'num_envs': 2, 'resend_period': 600.0})  # no resends to count
     env = RosVectorEnv(timeout=30)
     try:
@@ -138,6 +138,9 @@ def test_gym_env_an_action_or_seed_outside_its_range_is_a_value_error_and_nothin
         with pytest.raises(ValueError, match=r'reset\(seed=18446744073709551616\): env_sim takes seeds up to '
                                              r'2\*\*63 - 1'):
             env.reset(seed=2**64)  # Gymnasium takes any seed >= 0; a ROS integer parameter is an int64
+        with pytest.raises(ValueError, match=r"reset\(options=\{'low': -0.1\}\): an env node resets through a "
+                                             r'Trigger service, which takes no options'):
+            env.reset(options={'low': -0.1})
         env.reset()
         observations, rewards, *_ = env.step(np.array([1, 1]))  # still in step with the env node
         assert observations.tolist() == [1, 1]
