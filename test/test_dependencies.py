@@ -60,7 +60,7 @@ OPTIONAL = {'rl_agent/sb3_vec_env.py': 'SB3', 'msg_bridge/bags/to_minari.py': 'M
 # Declared although no module imports them, and why.
 NOT_IMPORTED = {
     'rmw_fastrtps_cpp': 'rl_agent/processes.py and the Makefile select it through RMW_IMPLEMENTATION',
-    'pytest-xdist': 'make test runs the suite on two workers',
+    'pytest-xdist': 'make test runs the suite on three work-stealing workers',
     'colcon-core': 'test_colcon.py runs colcon build',
     'colcon-ros': 'colcon builds the ament_python package through it',
     'colcon-python-setup-py': 'colcon reads setup.py through it',
