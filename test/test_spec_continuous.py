@@ -89,17 +89,24 @@ def test_spec_bridge_sends_continuous_commands_and_rejects_or_clips_those_outsid
     bridge = launch('spec_bridge', {'spec': str(SPEC), 'action_bounds': bounds})
     bridge.wait_for(r'connected', timeout=30)
 
-    answered: dict[tuple[int, int], float] = {}
+    # robot_sim free-runs until its first command, so a step or two may come between the first answer
+    # and the lockstep: the checks read values (which commands, which rows), never which step got which.
+    answered: dict[tuple[int, int], float] = {}  # a step keeps its first answer while it is sent again
 
     def answer(value: float, done) -> bool:
-        """Answer the newest step with ``value`` (again, as a step is sent again) unless it has another answer."""
+        """Answer the newest step with ``value``, or with the answer it already has."""
         if steps:
             newest = steps[-1]
             key = (int(newest.episode[0]), int(newest.step[0]))
-            if answered.setdefault(key, value) == value:
-                answers.publish(encode_action(ActionBatch(newest.env_index, newest.episode, newest.step,
-                                                          np.array([[value]]))))
+            answers.publish(encode_action(ActionBatch(newest.env_index, newest.episode, newest.step,
+                                                      np.array([[answered.setdefault(key, value)]]))))
         return done()
+
+    def turns() -> list[float]:
+        return [command.angular.z for command in commands]
+
+    def second_turn() -> float | None:
+        return next((turn for turn in turns() if turn != 1.5), None)
 
     probe.spin_until(lambda: answer(1.5, lambda: commands), 20, 'a first command')
     assert (commands[0].angular.z, commands[0].linear.x) == (1.5, 0.5)  # the row's value, the spec's fixed speed
@@ -108,18 +115,16 @@ def test_spec_bridge_sends_continuous_commands_and_rejects_or_clips_those_outsid
                          'the bridge to drop a row outside the bounds')
         for key in [key for key, value in answered.items() if value == 2.5]:
             del answered[key]  # refused: that step still waits for its answer
-        probe.spin_until(lambda: answer(-2.0, lambda: len(commands) >= 2), 20, 'a second command')
-        assert [command.angular.z for command in commands] == [1.5, -2.0]
+        probe.spin_until(lambda: answer(-2.0, lambda: second_turn() is not None), 20, 'a second command')
     else:
-        probe.spin_until(lambda: answer(-7.0, lambda: len(commands) >= 2), 20, 'a clipped command')
-        assert commands[1].angular.z == -2.0
-        probe.spin_until(lambda: any(batch.step[0] >= 2 for batch in steps), 20, 'the step the clipped turn led to')
-        led = next(batch for batch in steps if batch.step[0] == 2)
-        assert led.action[0, 0] == -2.0  # the row names the clipped turn that drove the robot
+        probe.spin_until(lambda: answer(-7.0, lambda: second_turn() is not None), 20, 'a clipped command')
+        probe.spin_until(lambda: any(batch.action[0, 0] == -2.0 for batch in steps), 20,
+                         'the step the clipped turn led to')  # the row names the clipped turn that drove the robot
+    assert second_turn() == -2.0 and set(turns()) <= {1.5, -2.0}, turns()
     bridge.interrupt(timeout=10)
     summary = re.search(r'stopping: .*', bridge.output()).group(0)
     if bounds == 'clip':
-        assert '(1 clipped into the action bounds); dropped: nothing' in summary, summary
+        assert re.search(r'\([1-9]\d* clipped into the action bounds\); dropped: nothing$', summary), summary
     else:
         assert re.search(r'\d+ commands; dropped: [1-9]\d* action out of bounds on /rl/action$', summary), summary
         assert 'action in row 0 is [2.5], expected within [[-2.0], [2.0]]' in bridge.output()
