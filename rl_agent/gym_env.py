@@ -36,6 +36,12 @@ __all__ = ['RosVectorEnv', 'RosEnv', 'spaces_of', 'call_asking_again']
 MAX_SEED = 2**63 - 1
 ASK_AGAIN_AFTER = 2.0
 """Seconds after which an unanswered reset is asked again (a server may drop a reply to a client not yet matched)."""
+TAKE_REPEATS_AFTER = 0.01
+"""Seconds after the last step heard past which ``step()`` first takes what came meanwhile (a repeat of the
+current step, not to be answered). env_sim sends a step again only after its ``resend_period`` (0.01 s at
+least) without progress, or to a subscriber that joined (then the step is answered twice: a duplicate, which
+env_sim counts and ignores), so a client back sooner has nothing to take; the take, a ``spin_once(0)``, costs
+about 0.1 ms in the Jazzy wheels, a sixth of a 64-env CartPole round trip."""
 
 
 def call_asking_again(client, request, spin_once: Callable[[], None], timeout: float, what: str):
@@ -170,6 +176,8 @@ class RosVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.current: StepBatch | None = None
         self.sent = None
+        self.heard_at = -np.inf
+        """``time.monotonic()`` when the current step was heard."""
         self.dropped = 0
         self.reset_requests = 0
         """``~/reset`` requests sent so far, a second one for a reset unanswered after ``ASK_AGAIN_AFTER``."""
@@ -293,7 +301,8 @@ class RosVectorEnv(VectorEnv):
             restarted = ended & (batch.episode == current.episode + 1) & (batch.step == 0)
             return bool((on | restarted).all())
 
-        self.link.executor.spin_once(timeout_sec=0)
+        if time.monotonic() - self.heard_at > TAKE_REPEATS_AFTER:
+            self.link.executor.spin_once(timeout_sec=0)
         self.link.steps.clear()  # before the action, whatever came repeats the current step: not to be answered
         self.sent = encode_action(ActionBatch(current.env_index, current.episode, current.step, rows))
         self.link.actions.publish(self.sent)
@@ -344,7 +353,7 @@ class RosVectorEnv(VectorEnv):
 
         limit = self.timeout if timeout is None else max(timeout, 0.0)
         self.link.spin_until(arrived, limit, f'{what} on {self.link.step_topic} (is the env node running?)')
-        self.current = found[0]
+        self.current, self.heard_at = found[0], time.monotonic()
         return self.current
 
     def _decode(self, msg) -> StepBatch | None:

@@ -109,10 +109,14 @@ class GymLoopEnv(BatchEnv):
         return StepResult(self._observe(), reward, terminated, truncated)
 
     def _actions(self, rows: np.ndarray) -> list:
-        """Each env's action in the form its space takes: an int, or an array of the box's shape and dtype."""
+        """Each env's action in the form its space takes: an int64 scalar, or an array of the box's shape and dtype.
+
+        An int64 scalar rather than a Python int: Gymnasium's ``Discrete.contains``, which envs such as
+        CartPole assert on every step, checks a Python int against ``np.iinfo`` first, a sixth of the step.
+        """
         space = self.action_space
         if isinstance(space, gym.spaces.Discrete):
-            return rows[:, 0].astype(np.int64).tolist()
+            return list(rows[:, 0].astype(np.int64))
         return list(rows.astype(space.dtype).reshape(len(rows), *space.shape))
 
 
