@@ -76,17 +76,35 @@ __all__ = [
 ]
 
 
-def _message(rows: np.ndarray, columns_label: str, row_label: str = ROW_LABEL) -> Float64MultiArray:
+def _message(rows: np.ndarray, columns_label: str, row_label: str = ROW_LABEL,
+             into: Float64MultiArray | None = None) -> Float64MultiArray:
+    """The message of ``rows``: ``into`` with its data replaced when its layout is already theirs, else a new one.
+
+    Building the layout (three message objects) costs about as much as everything else an encode does, and a
+    node that publishes N rows a step sends the same layout every time.
+    """
     count, width = rows.shape
-    msg = Float64MultiArray()
-    msg.layout.dim = [
-        MultiArrayDimension(label=row_label, size=count, stride=count * width),
-        MultiArrayDimension(label=columns_label, size=width, stride=width),
-    ]
-    msg.layout.data_offset = 0
+    msg = into if into is not None and _framed(into, count, width, columns_label, row_label) else None
+    if msg is None:
+        msg = Float64MultiArray()
+        msg.layout.dim = [
+            MultiArrayDimension(label=row_label, size=count, stride=count * width),
+            MultiArrayDimension(label=columns_label, size=width, stride=width),
+        ]
+        msg.layout.data_offset = 0
     # array.array from bytes skips the per-element checks of the generated setter.
     msg.data = array.array('d', np.ascontiguousarray(rows, dtype=np.float64).tobytes())
     return msg
+
+
+def _framed(msg: Float64MultiArray, count: int, width: int, columns_label: str, row_label: str) -> bool:
+    """Whether ``msg``'s layout is the one ``_message`` would build for these rows."""
+    layout = msg.layout
+    if layout.data_offset != 0 or len(layout.dim) != 2:
+        return False
+    rows, columns = layout.dim
+    return (rows.size == count and rows.stride == count * width and columns.size == width
+            and columns.stride == width and columns.label == columns_label and rows.label == row_label)
 
 
 def _rows(msg: Float64MultiArray, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str,
@@ -121,15 +139,15 @@ def step_array(batch: StepBatch) -> np.ndarray:
     return batch.to_rows()
 
 
-def encode_step(batch: StepBatch) -> Float64MultiArray:
-    """Build the step message of a batch."""
+def encode_step(batch: StepBatch, into: Float64MultiArray | None = None) -> Float64MultiArray:
+    """Build the step message of a batch (in ``into``, a step message of the same layout, when given)."""
     count = len(batch.env_index)
     action_size = np.asarray(batch.action).reshape(count, -1).shape[1] if count else np.shape(batch.action)[-1]
     obs_size = (
         np.asarray(batch.observation).reshape(count, -1).shape[1] if count else np.shape(batch.observation)[-1]
     )
     rows = batch.to_rows() if count else np.empty((0, len(STEP_COLUMNS) + action_size + obs_size))
-    return _message(rows, step_columns_label(action_size, obs_size))
+    return _message(rows, step_columns_label(action_size, obs_size), into=into)
 
 
 def accept_steps(msg: Float64MultiArray, info: EnvInfo | None = None, envs: EnvRanges | None = None,
@@ -160,9 +178,9 @@ def decode_step(msg: Float64MultiArray, info: EnvInfo | None = None, envs: EnvRa
     return batch
 
 
-def encode_action(batch: ActionBatch) -> Float64MultiArray:
+def encode_action(batch: ActionBatch, into: Float64MultiArray | None = None) -> Float64MultiArray:
     """Build the action message answering some rows of a step batch (propensity and exploration NaN where the
-    batch has none)."""
+    batch has none), in ``into`` (an action message of the same layout) when given."""
     count = len(batch.env_index)
     action = np.asarray(batch.action, dtype=np.float64).reshape(count, -1) if count else np.empty((0, 1))
     rows = np.empty((count, len(ACTION_COLUMNS) + action.shape[1] + len(ACTION_TRAILING)))  # one array, in place
@@ -170,7 +188,7 @@ def encode_action(batch: ActionBatch) -> Float64MultiArray:
     rows[:, len(ACTION_COLUMNS):-len(ACTION_TRAILING)] = action
     rows[:, PROPENSITY] = np.nan if batch.propensity is None else batch.propensity
     rows[:, EXPLORATION] = np.nan if batch.exploration is None else batch.exploration
-    return _message(rows, action_columns_label(action.shape[1]))
+    return _message(rows, action_columns_label(action.shape[1]), into=into)
 
 
 def accept_actions(msg: Float64MultiArray, info: EnvInfo | None = None) -> tuple[ActionBatch, RowFaults]:

@@ -176,6 +176,8 @@ class RosVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.current: StepBatch | None = None
         self.sent = None
+        self.action_message = None
+        """The last action message sent, refilled for the next (the same layout every step)."""
         self.heard_at = -np.inf
         """``time.monotonic()`` when the current step was heard."""
         self.dropped = 0
@@ -304,7 +306,8 @@ class RosVectorEnv(VectorEnv):
         if time.monotonic() - self.heard_at > TAKE_REPEATS_AFTER:
             self.link.executor.spin_once(timeout_sec=0)
         self.link.steps.clear()  # before the action, whatever came repeats the current step: not to be answered
-        self.sent = encode_action(ActionBatch(current.env_index, current.episode, current.step, rows))
+        self.sent = self.action_message = encode_action(
+            ActionBatch(current.env_index, current.episode, current.step, rows), self.action_message)
         self.link.actions.publish(self.sent)
         batch = self._wait(follows, 'the step answering the action')
         self.sent = None

@@ -146,6 +146,8 @@ class EnvSimNode(Node):
         self.subscribers = 0
         self.repeats = 0
         """Current steps sent again (to a subscriber that joined, or after a silence)."""
+        self.last_message: Float64MultiArray | None = None
+        """The current step as sent; refilled for the next step (the layout stays: N rows of one env)."""
         self.publish_clock()
         self.publish(self.session.reset())
         self.create_timer(WATCH_PERIOD, self.watch, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -171,7 +173,7 @@ class EnvSimNode(Node):
         return True
 
     def publish(self, batch) -> None:
-        self.last_message = encode_step(batch)
+        self.last_message = encode_step(batch, self.last_message)
         self.last_progress = time.monotonic()
         self.step_publisher.publish(self.last_message)
 
