@@ -68,43 +68,26 @@ from msg_bridge.transitions import Transitions
 __all__ = [
     'StepBatch', 'ActionBatch', 'EnvInfo', 'GroundTruthBatch', 'BatchRequest', 'ReplayBatch',
     'STEP_COLUMNS', 'ACTION_COLUMNS', 'step_columns_label', 'action_columns_label',
-    'encode_step', 'accept_steps', 'decode_step', 'step_array',
-    'encode_action', 'accept_actions', 'decode_action',
+    'encode_step', 'accept_steps', 'accept_step_rows', 'decode_step', 'step_array',
+    'encode_action', 'action_rows', 'accept_actions', 'accept_action_rows', 'decode_action', 'rows_message',
     'encode_env_info', 'decode_env_info',
     'encode_batch_request', 'decode_batch_request', 'encode_replay_batch', 'decode_replay_batch',
     'encode_ground_truth', 'decode_ground_truth', 'encode_metrics', 'decode_metrics',
 ]
 
 
-def _message(rows: np.ndarray, columns_label: str, row_label: str = ROW_LABEL,
-             into: Float64MultiArray | None = None) -> Float64MultiArray:
-    """The message of ``rows``: ``into`` with its data replaced when its layout is already theirs, else a new one.
-
-    Building the layout (three message objects) costs about as much as everything else an encode does, and a
-    node that publishes N rows a step sends the same layout every time.
-    """
+def rows_message(rows: np.ndarray, columns_label: str, row_label: str = ROW_LABEL) -> Float64MultiArray:
+    """The message of (count, width) ``rows`` under ``columns_label``, in the self-describing layout."""
     count, width = rows.shape
-    msg = into if into is not None and _framed(into, count, width, columns_label, row_label) else None
-    if msg is None:
-        msg = Float64MultiArray()
-        msg.layout.dim = [
-            MultiArrayDimension(label=row_label, size=count, stride=count * width),
-            MultiArrayDimension(label=columns_label, size=width, stride=width),
-        ]
-        msg.layout.data_offset = 0
+    msg = Float64MultiArray()
+    msg.layout.dim = [
+        MultiArrayDimension(label=row_label, size=count, stride=count * width),
+        MultiArrayDimension(label=columns_label, size=width, stride=width),
+    ]
+    msg.layout.data_offset = 0
     # array.array from bytes skips the per-element checks of the generated setter.
     msg.data = array.array('d', np.ascontiguousarray(rows, dtype=np.float64).tobytes())
     return msg
-
-
-def _framed(msg: Float64MultiArray, count: int, width: int, columns_label: str, row_label: str) -> bool:
-    """Whether ``msg``'s layout is the one ``_message`` would build for these rows."""
-    layout = msg.layout
-    if layout.data_offset != 0 or len(layout.dim) != 2:
-        return False
-    rows, columns = layout.dim
-    return (rows.size == count and rows.stride == count * width and columns.size == width
-            and columns.stride == width and columns.label == columns_label and rows.label == row_label)
 
 
 def _rows(msg: Float64MultiArray, scalars: tuple[str, ...], vectors: tuple[str, ...], what: str,
@@ -139,15 +122,15 @@ def step_array(batch: StepBatch) -> np.ndarray:
     return batch.to_rows()
 
 
-def encode_step(batch: StepBatch, into: Float64MultiArray | None = None) -> Float64MultiArray:
-    """Build the step message of a batch (in ``into``, a step message of the same layout, when given)."""
+def encode_step(batch: StepBatch) -> Float64MultiArray:
+    """Build the step message of a batch."""
     count = len(batch.env_index)
     action_size = np.asarray(batch.action).reshape(count, -1).shape[1] if count else np.shape(batch.action)[-1]
     obs_size = (
         np.asarray(batch.observation).reshape(count, -1).shape[1] if count else np.shape(batch.observation)[-1]
     )
     rows = batch.to_rows() if count else np.empty((0, len(STEP_COLUMNS) + action_size + obs_size))
-    return _message(rows, step_columns_label(action_size, obs_size), into=into)
+    return rows_message(rows, step_columns_label(action_size, obs_size))
 
 
 def accept_steps(msg: Float64MultiArray, info: EnvInfo | None = None, envs: EnvRanges | None = None,
@@ -159,8 +142,15 @@ def accept_steps(msg: Float64MultiArray, info: EnvInfo | None = None, envs: EnvR
     :return: the batch of good rows, and what was wrong with the others.
     :raises InvalidMessage: when the layout itself is broken or differs from ``info``.
     """
+    rows, (action_size, obs_size) = _rows(msg, STEP_COLUMNS, ('action', 'obs'), 'step message',
+                                          defaults=STEP_DEFAULTS)
+    return accept_step_rows(rows, action_size, obs_size, info, envs)
+
+
+def accept_step_rows(rows: np.ndarray, action_size: int, obs_size: int, info: EnvInfo | None = None,
+                     envs: EnvRanges | None = None) -> tuple[StepBatch, RowFaults]:
+    """``accept_steps`` for the rows of a message already read (``msg_bridge.wire`` reads them from its bytes)."""
     what = 'step message'
-    rows, (action_size, obs_size) = _rows(msg, STEP_COLUMNS, ('action', 'obs'), what, defaults=STEP_DEFAULTS)
     check_layout(action_size, obs_size, info, what)
     faults = step_faults(rows, action_size, info, envs, what)
     if faults:
@@ -178,9 +168,15 @@ def decode_step(msg: Float64MultiArray, info: EnvInfo | None = None, envs: EnvRa
     return batch
 
 
-def encode_action(batch: ActionBatch, into: Float64MultiArray | None = None) -> Float64MultiArray:
+def encode_action(batch: ActionBatch) -> Float64MultiArray:
     """Build the action message answering some rows of a step batch (propensity and exploration NaN where the
-    batch has none), in ``into`` (an action message of the same layout) when given."""
+    batch has none)."""
+    rows = action_rows(batch)
+    return rows_message(rows, action_columns_label(rows.shape[1] - len(ACTION_COLUMNS) - len(ACTION_TRAILING)))
+
+
+def action_rows(batch: ActionBatch) -> np.ndarray:
+    """The (N, 3 + K + 2) float64 rows of an action batch, as they travel."""
     count = len(batch.env_index)
     action = np.asarray(batch.action, dtype=np.float64).reshape(count, -1) if count else np.empty((0, 1))
     rows = np.empty((count, len(ACTION_COLUMNS) + action.shape[1] + len(ACTION_TRAILING)))  # one array, in place
@@ -188,7 +184,7 @@ def encode_action(batch: ActionBatch, into: Float64MultiArray | None = None) -> 
     rows[:, len(ACTION_COLUMNS):-len(ACTION_TRAILING)] = action
     rows[:, PROPENSITY] = np.nan if batch.propensity is None else batch.propensity
     rows[:, EXPLORATION] = np.nan if batch.exploration is None else batch.exploration
-    return _message(rows, action_columns_label(action.shape[1]), into=into)
+    return rows
 
 
 def accept_actions(msg: Float64MultiArray, info: EnvInfo | None = None) -> tuple[ActionBatch, RowFaults]:
@@ -196,9 +192,15 @@ def accept_actions(msg: Float64MultiArray, info: EnvInfo | None = None) -> tuple
 
     :raises InvalidMessage: when the layout is broken or its action width differs from ``info``.
     """
-    what = 'action message'
-    rows, (action_size,) = _rows(msg, ACTION_COLUMNS, ('action',), what, defaults=ACTION_DEFAULTS,
+    rows, (action_size,) = _rows(msg, ACTION_COLUMNS, ('action',), 'action message', defaults=ACTION_DEFAULTS,
                                  trailing=ACTION_TRAILING)
+    return accept_action_rows(rows, action_size, info)
+
+
+def accept_action_rows(rows: np.ndarray, action_size: int, info: EnvInfo | None = None,
+                       ) -> tuple[ActionBatch, RowFaults]:
+    """``accept_actions`` for the rows of a message already read, in the current layout."""
+    what = 'action message'
     check_layout(action_size, None, info, what)
     faults = action_faults(rows, info, what)
     if faults:
@@ -261,7 +263,7 @@ class ReplayBatch:
 def encode_batch_request(request: BatchRequest) -> Float64MultiArray:
     """Build the one-row request message."""
     row = np.array([[request.client, request.request, request.batch_size]], dtype=np.float64)
-    return _message(row, ','.join(BATCH_REQUEST_COLUMNS), REQUEST_ROW_LABEL)
+    return rows_message(row, ','.join(BATCH_REQUEST_COLUMNS), REQUEST_ROW_LABEL)
 
 
 def decode_batch_request(msg: Float64MultiArray, *, max_batch_size: int | None = None) -> BatchRequest:
@@ -289,7 +291,7 @@ def encode_replay_batch(batch: ReplayBatch) -> Float64MultiArray:
     ]).astype(np.float64).reshape(count, len(REPLAY_BATCH_COLUMNS))
     action_size, observation_size = moves.action.shape[1], moves.observation.shape[1]
     rows = np.hstack([ids, moves.action, moves.observation, moves.next_observation])
-    return _message(rows, replay_batch_columns_label(action_size, observation_size), TRANSITION_ROW_LABEL)
+    return rows_message(rows, replay_batch_columns_label(action_size, observation_size), TRANSITION_ROW_LABEL)
 
 
 _REPLAY = {name: index for index, name in enumerate(REPLAY_BATCH_COLUMNS)}
@@ -331,7 +333,7 @@ def encode_ground_truth(batch: GroundTruthBatch) -> Float64MultiArray:
     """Build the ground-truth message of some rows of a step batch."""
     columns = [batch.env_index, batch.episode, batch.step, batch.regret]
     rows = np.column_stack(columns).astype(np.float64).reshape(len(batch.env_index), len(GROUND_TRUTH_COLUMNS))
-    return _message(rows, ','.join(GROUND_TRUTH_COLUMNS))
+    return rows_message(rows, ','.join(GROUND_TRUTH_COLUMNS))
 
 
 def decode_ground_truth(msg: Float64MultiArray, *, num_envs: int | None = None) -> GroundTruthBatch:
@@ -349,7 +351,7 @@ def decode_ground_truth(msg: Float64MultiArray, *, num_envs: int | None = None) 
 
 def encode_metrics(rows: np.ndarray) -> Float64MultiArray:
     """Build an ``rl/metrics`` message of (episodes, ``METRICS_COLUMNS``) rows."""
-    return _message(np.asarray(rows, dtype=np.float64).reshape(-1, len(METRICS_COLUMNS)),
+    return rows_message(np.asarray(rows, dtype=np.float64).reshape(-1, len(METRICS_COLUMNS)),
                     metrics_columns_label(), METRICS_ROW_LABEL)
 
 

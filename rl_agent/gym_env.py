@@ -19,7 +19,6 @@ sends again (it heard no action) is answered again, as the learner node does.
 from __future__ import annotations
 
 import time
-from collections import deque
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -27,39 +26,21 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from msg_bridge.codec import ActionBatch, EnvInfo, StepBatch, decode_env_info, decode_step, encode_action
+from msg_bridge.codec import ActionBatch, EnvInfo, StepBatch, action_rows, decode_env_info
 from msg_bridge.errors import InvalidMessage
-from msg_bridge.topics import ACTION_TOPIC, ENV_INFO_HEARD, ENV_INFO_TOPIC, STEP_TOPIC, latched_qos, stream_qos
+from msg_bridge.topics import ENV_INFO_TOPIC
+from msg_bridge.wire import accept_step_bytes, action_wire, step_wire
+from rl_agent.ros_link import ASK_AGAIN_AFTER, Link, call_asking_again
 
 __all__ = ['RosVectorEnv', 'RosEnv', 'spaces_of', 'call_asking_again']
 
 MAX_SEED = 2**63 - 1
-ASK_AGAIN_AFTER = 2.0
-"""Seconds after which an unanswered reset is asked again (a server may drop a reply to a client not yet matched)."""
 TAKE_REPEATS_AFTER = 0.01
 """Seconds after the last step heard past which ``step()`` first takes what came meanwhile (a repeat of the
 current step, not to be answered). env_sim sends a step again only after its ``resend_period`` (0.01 s at
 least) without progress, or to a subscriber that joined (then the step is answered twice: a duplicate, which
 env_sim counts and ignores), so a client back sooner has nothing to take; the take, a ``spin_once(0)``, costs
 about 0.1 ms in the Jazzy wheels, a sixth of a 64-env CartPole round trip."""
-
-
-def call_asking_again(client, request, spin_once: Callable[[], None], timeout: float, what: str):
-    """The first reply to a request a second copy does not change, asked again every ``ASK_AGAIN_AFTER`` s.
-
-    A server that has not yet matched this client's reply reader drops its reply (Fast DDS waits for that
-    match only briefly; on a loaded machine discovery takes longer), so one request could wait forever.
-    """
-    deadline, futures = time.monotonic() + timeout, []
-    while not any(future.done() for future in futures):
-        if time.monotonic() > deadline:
-            raise TimeoutError(f'timed out after {timeout:g} s waiting for a reply from {what} '
-                               f'(asked {len(futures)} times)')
-        futures.append(client.call_async(request))
-        asked = time.monotonic()
-        while not any(future.done() for future in futures) and time.monotonic() - asked < ASK_AGAIN_AFTER:
-            spin_once()
-    return next(future for future in futures if future.done()).result()
 
 
 def spaces_of(info: EnvInfo) -> tuple[gym.Space, gym.Space]:
@@ -80,75 +61,6 @@ def spaces_of(info: EnvInfo) -> tuple[gym.Space, gym.Space]:
     return observation, gym.spaces.Box(low, high, (info.action_size,), np.float64)
 
 
-class _Link:
-    """The rclpy side, in a context of its own, so a Gymnasium script needs no rclpy set-up of its own."""
-
-    def __init__(self, namespace: str, env_node: str) -> None:
-        import rclpy
-        from rclpy.experimental import EventsExecutor
-
-        self.context = rclpy.Context()
-        rclpy.init(args=[], context=self.context)
-        self.node = self.executor = None
-        try:
-            self.node = rclpy.create_node('gym_env', namespace=namespace, context=self.context,
-                                          start_parameter_services=False)
-            self.executor = EventsExecutor(context=self.context)  # as the nodes spin (DESIGN rule 11)
-            self.executor.add_node(self.node)
-            self._connect(env_node)
-        except Exception:  # a bad namespace or node name: nothing stays on the graph
-            self.close()
-            raise
-
-    def _connect(self, env_node: str) -> None:
-        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-        from rcl_interfaces.srv import SetParameters
-        from std_msgs.msg import Float64MultiArray, String
-        from std_srvs.srv import Trigger
-
-        self.infos: list[String] = []
-        self.steps: deque[Float64MultiArray] = deque(maxlen=64)
-        self.info_subscription = self.node.create_subscription(
-            String, ENV_INFO_TOPIC, lambda msg: self.infos.append(msg), latched_qos(ENV_INFO_HEARD))
-        self.node.create_subscription(Float64MultiArray, STEP_TOPIC, lambda msg: self.steps.append(msg), stream_qos())
-        self.actions = self.node.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos())
-        self.step_topic = self.node.resolve_topic_name(STEP_TOPIC)
-        self.reset_name = f'{env_node}/reset'
-        self.reset_client = self.node.create_client(Trigger, self.reset_name)
-        self.trigger = Trigger.Request
-        self.parameters_name = f'{env_node}/set_parameters'
-        self.parameters_client = self.node.create_client(SetParameters, self.parameters_name)
-
-        def seed_request(seed: int) -> SetParameters.Request:
-            value = ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=seed)
-            return SetParameters.Request(parameters=[Parameter(name='reset_seed', value=value)])
-
-        self.seed_request = seed_request
-
-    def name(self, relative: str) -> str:
-        return self.node.resolve_topic_name(relative)
-
-    def call(self, client, request, timeout: float, what: str):
-        self.spin_until(client.service_is_ready, timeout, f'the service {what}')
-        return call_asking_again(client, request, lambda: self.executor.spin_once(timeout_sec=0.01), timeout, what)
-
-    def spin_until(self, condition: Callable[[], bool], timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while not condition():
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'timed out after {timeout:g} s waiting for {what}')
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def close(self) -> None:
-        import rclpy
-
-        if self.executor is not None:
-            self.executor.shutdown()
-        if self.node is not None:
-            self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-
-
 class RosVectorEnv(VectorEnv):
     """The N envs of one env node as a Gymnasium vector env (next-step autoreset).
 
@@ -164,7 +76,7 @@ class RosVectorEnv(VectorEnv):
     def __init__(self, namespace: str = '', env_node: str = 'env_sim', timeout: float = 10.0,
                  first_env_index: int | None = None) -> None:
         self.timeout = timeout
-        self.link = _Link(namespace, env_node)
+        self.link = Link(namespace, env_node)
         try:
             self.info = self._described(first_env_index)
         except Exception:
@@ -175,9 +87,10 @@ class RosVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.current: StepBatch | None = None
-        self.sent = None
-        self.action_message = None
-        """The last action message sent, refilled for the next (the same layout every step)."""
+        self.sent: bytes | None = None
+        """The action message answering the current step, serialized (``msg_bridge.wire``), until it is answered."""
+        self.step_wire, self.action_wire = step_wire(self.info), action_wire(self.info)
+        self.env_order = self.info.first_env_index + np.arange(self.num_envs)
         self.heard_at = -np.inf
         """``time.monotonic()`` when the current step was heard."""
         self.dropped = 0
@@ -306,8 +219,8 @@ class RosVectorEnv(VectorEnv):
         if time.monotonic() - self.heard_at > TAKE_REPEATS_AFTER:
             self.link.executor.spin_once(timeout_sec=0)
         self.link.steps.clear()  # before the action, whatever came repeats the current step: not to be answered
-        self.sent = self.action_message = encode_action(
-            ActionBatch(current.env_index, current.episode, current.step, rows), self.action_message)
+        self.sent = self.action_wire.encode(action_rows(ActionBatch(current.env_index, current.episode, current.step,
+                                                                    rows)))
         self.link.actions.publish(self.sent)
         batch = self._wait(follows, 'the step answering the action')
         self.sent = None
@@ -359,14 +272,15 @@ class RosVectorEnv(VectorEnv):
         self.current, self.heard_at = found[0], time.monotonic()
         return self.current
 
-    def _decode(self, msg) -> StepBatch | None:
+    def _decode(self, serialized: bytes) -> StepBatch | None:
         """A step batch of all N envs in env order, or None for a message that is not one (counted)."""
         try:
-            batch = decode_step(msg, self.info)
+            batch, faults = accept_step_bytes(serialized, self.step_wire, self.info)
+            faults.raise_first()
         except InvalidMessage:
             self.dropped += 1
             return None
-        expected = self.info.first_env_index + np.arange(self.num_envs)
+        expected = self.env_order
         if np.array_equal(batch.env_index, expected):  # env_sim sends its envs in order: nothing to sort
             return batch
         order = np.argsort(batch.env_index)

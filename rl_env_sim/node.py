@@ -44,13 +44,7 @@ from rosgraph_msgs.msg import Clock as ClockMessage
 from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
-from msg_bridge.codec import (
-    GroundTruthBatch,
-    accept_actions,
-    encode_env_info,
-    encode_ground_truth,
-    encode_step,
-)
+from msg_bridge.codec import GroundTruthBatch, encode_env_info, encode_ground_truth
 from msg_bridge.config import option, validate
 from msg_bridge.drops import DropCounter
 from msg_bridge.errors import ConfigError
@@ -65,6 +59,7 @@ from msg_bridge.topics import (
     latched_qos,
     stream_qos,
 )
+from msg_bridge.wire import accept_action_bytes, action_wire, step_wire
 from rl_env_sim.envs import make_env
 from rl_env_sim.session import EnvSession, describe_env
 from rl_env_sim.sim_clock import SimClock
@@ -135,7 +130,10 @@ class EnvSimNode(Node):
             self.ground_truth_publisher = self.create_publisher(
                 Float64MultiArray, GROUND_TRUTH_TOPIC, stream_qos(config.qos_depth)
             )
-        self.create_subscription(Float64MultiArray, ACTION_TOPIC, self.on_action, stream_qos(config.qos_depth))
+        # Steps and actions go as bytes (msg_bridge.wire): the messages of the lockstep loop, all of one layout.
+        self.step_wire, self.action_wire = step_wire(self.info), action_wire(self.info)
+        self.create_subscription(Float64MultiArray, ACTION_TOPIC, self.on_action, stream_qos(config.qos_depth),
+                                 raw=True)
         self.create_service(Trigger, '~/reset', self.on_reset)
         self.info_publisher.publish(encode_env_info(self.info))
         self.clock = config.sim_clock()
@@ -146,8 +144,6 @@ class EnvSimNode(Node):
         self.subscribers = 0
         self.repeats = 0
         """Current steps sent again (to a subscriber that joined, or after a silence)."""
-        self.last_message: Float64MultiArray | None = None
-        """The current step as sent; refilled for the next step (the layout stays: N rows of one env)."""
         self.publish_clock()
         self.publish(self.session.reset())
         self.create_timer(WATCH_PERIOD, self.watch, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -173,13 +169,13 @@ class EnvSimNode(Node):
         return True
 
     def publish(self, batch) -> None:
-        self.last_message = encode_step(batch, self.last_message)
+        self.last_message = self.step_wire.encode(batch.to_rows())
         self.last_progress = time.monotonic()
         self.step_publisher.publish(self.last_message)
 
-    def on_action(self, msg: Float64MultiArray) -> None:
-        actions = self.drops.accept(ACTION_TOPIC, 'dropped an action message', 'dropped action rows', accept_actions,
-                                    msg, self.action_info)
+    def on_action(self, serialized: bytes) -> None:
+        actions = self.drops.accept(ACTION_TOPIC, 'dropped an action message', 'dropped action rows',
+                                    accept_action_bytes, serialized, self.action_wire, self.action_info)
         if actions is None:
             return
         stats = self.session.stats

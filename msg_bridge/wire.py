@@ -1,0 +1,121 @@
+"""Step and action messages of one expected layout as the bytes DDS carries, for the two ends of the lockstep loop.
+
+Why: env_sim and a client (``RosVectorEnv``) send one message of the same layout (N rows, the same
+columns) each step and wait for the answer, so every microsecond of a message is on the round trip.
+rclpy's ``publish()`` converts a Float64MultiArray to C and serializes it, and a subscription builds
+five Python objects per message (the message, its layout, two dimensions, the data array): about
+15 us a message at 64 envs, deserializing alone. A ``Wire`` serializes its layout once (with
+``rclpy.serialization``, so the bytes are the middleware's own) and sends ``layout bytes + rows``;
+a message whose bytes are that layout followed by N rows is read straight from the buffer. Any other
+message (another layout, an older peer's, fewer rows, a broken layout) is deserialized and read by
+the codec as before. Either way the rows go through the codec's checks (``accept_step_rows``,
+``accept_action_rows``), so nothing is checked less; a message that is not even a Float64MultiArray
+is an InvalidMessage of kind ``layout``.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import Float64MultiArray
+
+from msg_bridge.codec import accept_action_rows, accept_actions, accept_step_rows, accept_steps, rows_message
+from msg_bridge.contract import (
+    ACTION_COLUMNS,
+    ACTION_TRAILING,
+    STEP_COLUMNS,
+    ActionBatch,
+    EnvInfo,
+    EnvRanges,
+    RowFaults,
+    StepBatch,
+    action_columns_label,
+    step_columns_label,
+)
+from msg_bridge.errors import InvalidMessage
+
+__all__ = ['Wire', 'step_wire', 'action_wire', 'accept_step_bytes', 'accept_action_bytes']
+
+
+class Wire:
+    """The serialized form of the messages of one layout: ``count`` rows under one column label.
+
+    :param sizes: the label's vector sizes, as the codec reads them (``(action_size, obs_size)`` for steps).
+    """
+
+    def __init__(self, count: int, columns_label: str, width: int, sizes: tuple[int, ...]) -> None:
+        self.shape, self.sizes = (count, width), sizes
+        template = rows_message(np.zeros(self.shape), columns_label)
+        serialized = serialize_message(template)
+        data_at = len(serialized) - 8 * count * width
+        self.head_size = _rows_at(template)  # the bytes up to the data, less the alignment padding before it
+        self.head = serialized[:self.head_size]
+        if (serialized[data_at:] != bytes(template.data) or not 0 <= data_at - self.head_size < 8
+                or self.head[-4:] != struct.pack('<I', count * width)):
+            raise RuntimeError(f'the middleware serializes a Float64MultiArray of {columns_label!r} otherwise')
+        self.prefix = self.head + bytes(data_at - self.head_size)  # the padding's bytes are whatever: zeros here
+        self.size = len(serialized)
+
+    def encode(self, rows: np.ndarray) -> bytes:
+        """The message of ``rows``, which must have the wire's shape."""
+        if rows.shape != self.shape:
+            raise ValueError(f'rows of shape {rows.shape} on a wire of {self.shape}')
+        return self.prefix + np.ascontiguousarray(rows, dtype=np.float64).tobytes()
+
+    def rows(self, serialized: bytes) -> np.ndarray | None:
+        """The rows of a message of this layout (a copy: aligned and writable, as the codec's), or None for any
+        other message."""
+        if len(serialized) != self.size or not serialized.startswith(self.head):
+            return None
+        return np.frombuffer(serialized, dtype=np.float64, offset=len(self.prefix)).reshape(self.shape).copy()
+
+
+def _rows_at(msg: Float64MultiArray) -> int:
+    """Where the data's length ends in the CDR of ``msg``: the 4-byte encapsulation, then (offsets from there)
+    the dimensions (a count, then each label's length, bytes and NUL aligned to 4, its size and stride), the
+    data offset and the data's length. Alignment padding follows, before the doubles."""
+    at = 4
+    for dimension in msg.layout.dim:
+        at += 4 + len(dimension.label.encode()) + 1
+        at = -(-at // 4) * 4 + 8
+    return 4 + at + 8
+
+
+def step_wire(info: EnvInfo) -> Wire:
+    """The step messages of an env node that sends all ``info.num_envs`` envs in each."""
+    return Wire(info.num_envs, step_columns_label(info.action_size, info.observation_size),
+                len(STEP_COLUMNS) + info.action_size + info.observation_size, (info.action_size, info.observation_size))
+
+
+def action_wire(info: EnvInfo) -> Wire:
+    """The action messages answering every env of such a node at once, in the current layout."""
+    return Wire(info.num_envs, action_columns_label(info.action_size),
+                len(ACTION_COLUMNS) + info.action_size + len(ACTION_TRAILING), (info.action_size,))
+
+
+def _message(serialized: bytes, what: str) -> Float64MultiArray:
+    try:
+        return deserialize_message(serialized, Float64MultiArray)
+    except RuntimeError as error:  # rclpy's RMWError: bytes no Float64MultiArray serializes to
+        raise InvalidMessage(f'{what}: not a Float64MultiArray ({str(error).split(", at ")[0]})',
+                             kind='layout') from None
+
+
+def accept_step_bytes(serialized: bytes, wire: Wire, info: EnvInfo | None = None, envs: EnvRanges | None = None,
+                      ) -> tuple[StepBatch, RowFaults]:
+    """``accept_steps`` of a serialized step message, read from its bytes when it has ``wire``'s layout."""
+    rows = wire.rows(serialized)
+    if rows is None:
+        return accept_steps(_message(serialized, 'step message'), info, envs)
+    return accept_step_rows(rows, *wire.sizes, info, envs)
+
+
+def accept_action_bytes(serialized: bytes, wire: Wire, info: EnvInfo | None = None,
+                        ) -> tuple[ActionBatch, RowFaults]:
+    """``accept_actions`` of a serialized action message, read from its bytes when it has ``wire``'s layout."""
+    rows = wire.rows(serialized)
+    if rows is None:
+        return accept_actions(_message(serialized, 'action message'), info)
+    return accept_action_rows(rows, *wire.sizes, info)

@@ -1,0 +1,111 @@
+"""msg_bridge.wire against rclpy's own serialization and the codec: the same bytes, the same rows, the same faults.
+
+The ground truth is ``rclpy.serialization`` (the middleware's CDR) of the codec's message, and the codec's reading
+of the deserialized message; the wire must match both for every layout it reads, and hand every other message to
+the codec.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+
+from msg_bridge.codec import ActionBatch, StepBatch, accept_actions, accept_steps, encode_action, encode_step
+from msg_bridge.contract import EnvInfo
+from msg_bridge.errors import InvalidMessage
+from msg_bridge.wire import accept_action_bytes, accept_step_bytes, action_wire, step_wire
+
+FIELDS = ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated', 'action', 'observation')
+
+
+def infos() -> list[EnvInfo]:
+    return [EnvInfo(env='CartPole-v1', num_envs=count, observation_size=4, action_size=1, num_actions=2)
+            for count in (1, 3, 64)] + [
+        EnvInfo(env='FrozenLake-v1', num_envs=5, observation_size=1, action_size=1, num_actions=4, num_states=16),
+        EnvInfo(env='Box', num_envs=4, observation_size=3, action_size=2, action_low=[-1.0, -2.0],
+                action_high=[1.0, 2.0]),
+    ]
+
+
+def a_step(info: EnvInfo, seed: int) -> StepBatch:
+    rng, count = np.random.default_rng(seed), info.num_envs
+    step = rng.integers(0, 3, count)
+    if info.num_actions is not None:
+        action = rng.integers(info.num_actions, size=(count, info.action_size)).astype(float)
+    else:
+        action = rng.uniform(info.action_low, info.action_high, size=(count, info.action_size))
+    action[step == 0] = np.nan
+    observation = (rng.integers(info.num_states, size=(count, 1)).astype(float) if info.num_states
+                   else rng.normal(size=(count, info.observation_size)))
+    return StepBatch(np.arange(count), np.full(count, 7), step, np.where(step == 0, 0.0, rng.normal(size=count)),
+                     np.zeros(count, dtype=bool), np.zeros(count, dtype=bool), action, observation)
+
+
+def an_action(info: EnvInfo, step: StepBatch) -> ActionBatch:
+    action = np.clip(np.nan_to_num(step.action), info.action_low or 0, info.action_high or 0) \
+        if info.num_actions is None else np.zeros((info.num_envs, info.action_size))
+    return ActionBatch(step.env_index, step.episode, step.step, action, np.full(info.num_envs, 0.5))
+
+
+def same_batch(a, b) -> bool:
+    return all(np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True) for name in a.__dataclass_fields__
+               if name != 'rows')
+
+
+@pytest.mark.parametrize('info', infos(), ids=lambda info: f'{info.env}x{info.num_envs}')
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_the_wire_sends_the_bytes_rclpy_serializes_and_reads_what_the_codec_reads(info, seed):
+    step, wire = a_step(info, seed), step_wire(info)
+    serialized = serialize_message(encode_step(step))
+    head = wire.head_size
+    assert wire.encode(step.to_rows())[:head] == serialized[:head]
+    assert wire.encode(step.to_rows())[-8 * step.to_rows().size:] == serialized[-8 * step.to_rows().size:]
+    fast, fast_faults = accept_step_bytes(serialized, wire, info)
+    slow, slow_faults = accept_steps(encode_step(step), info)
+    assert wire.rows(serialized) is not None and same_batch(fast, slow) and not fast_faults and not slow_faults
+    actions = an_action(info, step)
+    fast, _ = accept_action_bytes(serialize_message(encode_action(actions)), action_wire(info), info)
+    assert action_wire(info).rows(serialize_message(encode_action(actions))) is not None
+    assert same_batch(fast, accept_actions(encode_action(actions), info)[0])
+
+
+def test_padding_bytes_before_the_rows_are_not_part_of_the_layout():
+    info = infos()[2]
+    wire, serialized = step_wire(info), bytearray(serialize_message(encode_step(a_step(info, 0))))
+    serialized[wire.head_size:len(wire.prefix)] = b'\xab' * (len(wire.prefix) - wire.head_size)
+    assert wire.rows(bytes(serialized)) is not None
+
+
+def test_a_message_of_another_layout_is_read_by_the_codec():
+    info = infos()[2]
+    step = a_step(info, 1)
+    fewer = StepBatch(*(getattr(step, name)[:5] for name in FIELDS))
+    serialized = serialize_message(encode_step(fewer))
+    assert step_wire(info).rows(serialized) is None
+    batch, faults = accept_step_bytes(serialized, step_wire(info), info)
+    assert len(batch) == 5 and not faults and same_batch(batch, accept_steps(encode_step(fewer), info)[0])
+
+
+def test_a_bad_row_in_the_wires_layout_is_found_and_named_as_by_the_codec():
+    info = infos()[2]
+    step = a_step(info, 2)
+    action = step.action.copy()
+    action[np.flatnonzero(step.step > 0)[0]] = 5.0  # CartPole has actions 0 and 1
+    bad = StepBatch(step.env_index, step.episode, step.step, step.reward, step.terminated, step.truncated, action,
+                    step.observation)
+    batch, faults = accept_step_bytes(serialize_message(encode_step(bad)), step_wire(info), info)
+    expected, expected_faults = accept_steps(encode_step(bad), info)
+    assert faults.counts == expected_faults.counts == {'action out of range': 1}
+    assert faults.first == expected_faults.first and len(batch) == info.num_envs - 1
+
+
+def test_bytes_no_float64_multi_array_serializes_to_are_an_invalid_message_of_kind_layout():
+    with pytest.raises(InvalidMessage, match='action message: not a Float64MultiArray') as error:
+        accept_action_bytes(b'\x00\x01\x00\x00\xff\xff\xff\xff', action_wire(infos()[0]), infos()[0])
+    assert error.value.kind == 'layout'
+
+
+def test_the_wire_refuses_rows_of_another_shape():
+    with pytest.raises(ValueError, match=r'rows of shape \(2, 11\) on a wire of \(3, 11\)'):
+        step_wire(infos()[1]).encode(np.zeros((2, 11)))
