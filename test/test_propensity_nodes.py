@@ -22,6 +22,7 @@ import signal
 import numpy as np
 from root_topics import ACTION_TOPIC, STEP_TOPIC
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_srvs.srv import Trigger
 
 from msg_bridge.bags import Reader, learner_infos, read_actions, read_steps, transitions
 from msg_bridge.bags.plot import metrics_rows
@@ -37,7 +38,7 @@ FROZEN = EnvInfo('FrozenLake-v1', 4, 1, num_states=16, num_actions=4)
 EPSILON = 0.3
 
 
-def record(launch, tmp_path, learner_parameters: dict, until: str) -> tuple:
+def record(launch, probe, tmp_path, learner_parameters: dict, until: str) -> tuple:
     """A bag of env_sim (FrozenLake x4) answered by a learner, recorded from its first action."""
     path = tmp_path / 'run'
     env_sim = launch('env_sim', {'env': 'FrozenLake-v1', 'num_envs': 4, 'seed': 3})
@@ -53,7 +54,11 @@ def record(launch, tmp_path, learner_parameters: dict, until: str) -> tuple:
         env_sim.process.send_signal(signal.SIGCONT)
     learner.wait_for(until, timeout=60)
     recorder.wait_for('in custom_data', timeout=10)
+    # every step is in the bag before the SIGTERM (a loaded recorder was 33 steps behind): env_sim leaves once
+    # the recorder acknowledged its last steps, and the recorder's in-order executor answers a call after them
+    env_sim.interrupt(timeout=10)
     learner.interrupt(timeout=10)
+    probe.call(Trigger, '/recorder/resume', Trigger.Request())
     recorder.process.send_signal(signal.SIGTERM)
     recorder.process.wait(timeout=10)
     return path, learner
@@ -88,13 +93,13 @@ def check_described(path, algorithm: str, mode: str, propensities: bool = True) 
     return learner
 
 
-def test_eval_propensities_are_the_saved_greedy_policys_and_the_bag_names_the_learner(launch, tmp_path):
+def test_eval_propensities_are_the_saved_greedy_policys_and_the_bag_names_the_learner(launch, probe, tmp_path):
     q_values = np.random.default_rng(11).integers(0, 3, size=(16, 4)).astype(np.float64)  # many ties
     agent = build_agent('q_learning', FROZEN, QLearningConfig())
     agent.q_values = q_values
     policy = tmp_path / 'greedy'
     save_arrays(policy, agent.state(), policy_metadata('q_learning', agent))
-    path, _ = record(launch, tmp_path, {'mode': 'eval', 'policy_path': str(policy), 'log_every': 40, 'seed': 9},
+    path, _ = record(launch, probe, tmp_path, {'mode': 'eval', 'policy_path': str(policy), 'log_every': 40, 'seed': 9},
                      until=r'episodes=\d+ steps')
     moves = transitions(path)
     assert len(moves) > 100 and np.isfinite(moves.propensity).mean() >= 0.99
@@ -110,10 +115,10 @@ def test_eval_propensities_are_the_saved_greedy_policys_and_the_bag_names_the_le
     assert learner['seed'] == 9 and learner['learner']['policy_path'] == str(policy)
 
 
-def test_train_propensities_are_epsilon_greedys_with_the_metrics_epsilon(launch, tmp_path):
+def test_train_propensities_are_epsilon_greedys_with_the_metrics_epsilon(launch, probe, tmp_path):
     parameters = {'max_steps': 3000, 'exit_when_done': False, 'epsilon_start': EPSILON, 'epsilon_end': EPSILON,
                   'epsilon_decay_steps': 0, 'seed': 7}
-    path, _ = record(launch, tmp_path, parameters, until='training done after')
+    path, _ = record(launch, probe, tmp_path, parameters, until='training done after')
     with Reader(path) as reader:
         metrics = metrics_rows(reader)
     epsilon = set(metrics[:, METRICS_COLUMNS.index('epsilon')].tolist())
@@ -131,11 +136,11 @@ def test_train_propensities_are_epsilon_greedys_with_the_metrics_epsilon(launch,
     assert learner['config']['epsilon_end'] == EPSILON and learner['seed'] == 7
 
 
-def test_train_exploration_rates_follow_the_decaying_epsilon_schedule(launch, tmp_path):
+def test_train_exploration_rates_follow_the_decaying_epsilon_schedule(launch, probe, tmp_path):
     start, end, decay = 1.0, 0.1, 1000
     parameters = {'max_steps': 1500, 'exit_when_done': False, 'epsilon_start': start, 'epsilon_end': end,
                   'epsilon_decay_steps': decay, 'seed': 4}
-    path, _ = record(launch, tmp_path, parameters, until='training done after')
+    path, _ = record(launch, probe, tmp_path, parameters, until='training done after')
     rates, moves = recorded_rates(path)
     assert len(rates) >= 1500 and moves.max() >= 1500 and moves.min() < 4  # from the first answer to the last
     np.testing.assert_allclose(rates, start + np.minimum(1.0, moves / decay) * (end - start), rtol=0, atol=1e-12)
@@ -146,8 +151,8 @@ def test_train_exploration_rates_follow_the_decaying_epsilon_schedule(launch, tm
                                start + np.minimum(1.0, logged / decay) * (end - start), rtol=0, atol=1e-12)
 
 
-def test_thompson_sampling_training_says_it_gives_no_propensities_and_gives_none(launch, tmp_path):
-    path, _ = record(launch, tmp_path, {'algorithm': 'thompson', 'max_steps': 400, 'exit_when_done': False,
+def test_thompson_sampling_training_says_it_gives_no_propensities_and_gives_none(launch, probe, tmp_path):
+    path, _ = record(launch, probe, tmp_path, {'algorithm': 'thompson', 'max_steps': 400, 'exit_when_done': False,
                                         'seed': 5}, until='training done after')
     moves = transitions(path)
     assert len(moves) >= 400 and np.isnan(moves.propensity).all()  # a posterior draw's arm: no closed form
