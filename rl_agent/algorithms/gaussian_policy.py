@@ -30,7 +30,7 @@ current weights count.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -41,6 +41,7 @@ from msg_bridge.errors import ConfigError
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.features import parse_bounds
 from rl_agent.algorithms.gaussian import ActionScale, RadialBasis, censored_env_density, censored_score
+from rl_agent.algorithms.policy_search import Episode
 
 __all__ = ['GaussianPolicyConfig', 'GaussianPolicy', 'EpisodeBook', 'Adam', 'likelihood_ratio_gradient',
            'build_gaussian_policy', 'MAX_FEATURES']
@@ -73,18 +74,6 @@ class GaussianPolicyConfig:
 
     def __post_init__(self) -> None:
         validate(self)
-
-
-@dataclass
-class Episode:
-    """The moves of one env's current episode, as they arrived."""
-
-    episode: int
-    observations: list = field(default_factory=list)
-    actions: list = field(default_factory=list)
-    rewards: list = field(default_factory=list)
-    bootstrap: np.ndarray | None = None
-    """the observation reached on truncation, whose baseline value ends the returns"""
 
 
 class EpisodeBook:
