@@ -50,8 +50,10 @@ class Wire:
         template = rows_message(np.zeros(self.shape), columns_label)
         serialized = serialize_message(template)
         data_at = len(serialized) - 8 * count * width
-        self.head_size = _rows_at(template)  # the bytes up to the data, less the alignment padding before it
+        self.pieces = _layout_pieces(template)  # the layout's bytes, less the alignment padding CDR leaves unset
+        self.head_size = self.pieces[-1][1]  # the bytes up to the data, less the alignment padding before it
         self.head = serialized[:self.head_size]
+        self.match = [(start, self.head[start:end]) for start, end in self.pieces]
         if (serialized[data_at:] != bytes(template.data) or not 0 <= data_at - self.head_size < 8
                 or self.head[-4:] != struct.pack('<I', count * width)):
             raise RuntimeError(f'the middleware serializes a Float64MultiArray of {columns_label!r} otherwise')
@@ -67,20 +69,25 @@ class Wire:
     def rows(self, serialized: bytes) -> np.ndarray | None:
         """The rows of a message of this layout (a copy: aligned and writable, as the codec's), or None for any
         other message."""
-        if len(serialized) != self.size or not serialized.startswith(self.head):
+        if len(serialized) != self.size or not all(serialized.startswith(part, at) for at, part in self.match):
             return None
         return np.frombuffer(serialized, dtype=np.float64, offset=len(self.prefix)).reshape(self.shape).copy()
 
 
-def _rows_at(msg: Float64MultiArray) -> int:
-    """Where the data's length ends in the CDR of ``msg``: the 4-byte encapsulation, then (offsets from there)
-    the dimensions (a count, then each label's length, bytes and NUL aligned to 4, its size and stride), the
-    data offset and the data's length. Alignment padding follows, before the doubles."""
-    at = 4
+def _layout_pieces(msg: Float64MultiArray) -> list[tuple[int, int]]:
+    """The byte ranges of the layout in the CDR of ``msg``, up to the data's length: the 4-byte encapsulation,
+    then (offsets from there) the dimension count and each dimension (its label's length, bytes and NUL, then
+    padding to 4, its size and stride), the data offset and the data's length. The padding after a label is
+    in no range: the serializer may leave it as it found it. More padding follows, before the doubles."""
+    pieces, at = [(0, 8)], 4  # the encapsulation and the dimension count
     for dimension in msg.layout.dim:
-        at += 4 + len(dimension.label.encode()) + 1
-        at = -(-at // 4) * 4 + 8
-    return 4 + at + 8
+        label_end = at + 4 + len(dimension.label.encode()) + 1
+        pieces.append((4 + at, 4 + label_end))
+        at = -(-label_end // 4) * 4
+        pieces.append((4 + at, 4 + at + 8))
+        at += 8
+    pieces.append((4 + at, 4 + at + 8))  # data offset, data length
+    return pieces
 
 
 def step_wire(info: EnvInfo) -> Wire:

@@ -83,7 +83,8 @@ def test_bag_cdr_encoder_matches_rclpy():
     batch = step_batches(3)[1]
     message, rows = encode_step(batch), step_array(batch)
     ours = deserialize_message(encode_float64_multiarray(rows, step_columns_label(1, 1)), Float64MultiArray)
-    assert ours == message
+    assert ours.layout == message.layout  # and the data, a column of NaN (unknown) included
+    assert np.array_equal(np.asarray(ours.data), np.asarray(message.data), equal_nan=True)
     assert deserialize_message(encode_string('héllo'), String).data == 'héllo'
 
 

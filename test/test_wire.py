@@ -58,8 +58,8 @@ def same_batch(a, b) -> bool:
 def test_the_wire_sends_the_bytes_rclpy_serializes_and_reads_what_the_codec_reads(info, seed):
     step, wire = a_step(info, seed), step_wire(info)
     serialized = serialize_message(encode_step(step))
-    head = wire.head_size
-    assert wire.encode(step.to_rows())[:head] == serialized[:head]
+    encoded = wire.encode(step.to_rows())
+    assert all(encoded[start:end] == serialized[start:end] for start, end in wire.pieces)  # padding aside
     assert wire.encode(step.to_rows())[-8 * step.to_rows().size:] == serialized[-8 * step.to_rows().size:]
     fast, fast_faults = accept_step_bytes(serialized, wire, info)
     slow, slow_faults = accept_steps(encode_step(step), info)
@@ -74,6 +74,8 @@ def test_padding_bytes_before_the_rows_are_not_part_of_the_layout():
     info = infos()[2]
     wire, serialized = step_wire(info), bytearray(serialize_message(encode_step(a_step(info, 0))))
     serialized[wire.head_size:len(wire.prefix)] = b'\xab' * (len(wire.prefix) - wire.head_size)
+    for (_, end), (start, _) in zip(wire.pieces, wire.pieces[1:]):  # after a label, up to its size
+        serialized[end:start] = b'\xcd' * (start - end)
     assert wire.rows(bytes(serialized)) is not None
 
 
@@ -107,5 +109,7 @@ def test_bytes_no_float64_multi_array_serializes_to_are_an_invalid_message_of_ki
 
 
 def test_the_wire_refuses_rows_of_another_shape():
-    with pytest.raises(ValueError, match=r'rows of shape \(2, 11\) on a wire of \(3, 11\)'):
-        step_wire(infos()[1]).encode(np.zeros((2, 11)))
+    wire = step_wire(infos()[1])
+    width = wire.shape[1]  # the step columns, action[1] and obs[4]
+    with pytest.raises(ValueError, match=rf'rows of shape \(2, {width}\) on a wire of \(3, {width}\)'):
+        wire.encode(np.zeros((2, width)))
