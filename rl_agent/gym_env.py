@@ -30,9 +30,9 @@ from msg_bridge.codec import ActionBatch, EnvInfo, StepBatch, action_rows, decod
 from msg_bridge.errors import InvalidMessage
 from msg_bridge.topics import ENV_INFO_TOPIC
 from msg_bridge.wire import accept_step_bytes, action_wire, step_wire
-from rl_agent.ros_link import ASK_AGAIN_AFTER, Link, call_asking_again
+from rl_agent.ros_link import ASK_AGAIN_AFTER, Link
 
-__all__ = ['RosVectorEnv', 'RosEnv', 'spaces_of', 'call_asking_again']
+__all__ = ['RosVectorEnv', 'RosEnv', 'spaces_of']
 
 MAX_SEED = 2**63 - 1
 TAKE_REPEATS_AFTER = 0.01

@@ -72,7 +72,7 @@ class Probe:
         Only for services a second call does not change (resets, queries, pause, resume): in CI a
         ``~/reset`` went unanswered for 10 s, its reply dropped by a server not yet matched to the client.
         """
-        from rl_agent.gym_env import call_asking_again
+        from rl_agent.ros_link import call_asking_again
 
         client = self.node.create_client(service_type, name)
         self.spin_until(client.service_is_ready, timeout, f'service {name}')
