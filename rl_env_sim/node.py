@@ -185,6 +185,7 @@ class EnvSimNode(Node):
         if batch is not None and self.advance_clock():
             self.publish_ground_truth(batch)
             self.publish(batch)
+            self.session.env.start_ended_episodes()  # while the agent works out its next actions
 
     def count_ignored_rows(self, stale: int, duplicate: int) -> None:
         self.drops.drop(ACTION_TOPIC, 'stale', 'ignored action rows answering a step that is not current (stale)',

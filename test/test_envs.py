@@ -231,3 +231,25 @@ def test_a_box_action_env_runs_through_the_loop_adapter_and_announces_its_bounds
     result = env.step(np.array([[0.7], [-0.3]]))
     observation, reward, *_ = reference.step(np.array([0.7], dtype=np.float32))
     assert np.array_equal(result.observation[0], observation.astype(np.float64)) and result.reward[0] == reward
+
+
+def _run(env_id: str, num_envs: int, seed: int, early: bool) -> list[np.ndarray]:
+    """Every output of 150 random steps, with or without the new episodes begun between steps."""
+    env = make_env(env_id, num_envs)
+    outputs = [env.reset(seed=seed)]
+    actions = np.random.default_rng(seed + 1).integers(2, size=(150, num_envs))
+    for row in actions:
+        if early:
+            env.start_ended_episodes()
+        result = env.step(row)
+        outputs += [result.observation, result.reward, result.terminated, result.truncated, result.started]
+    return outputs
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+@pytest.mark.parametrize('env_id', ['CartPole-v1', 'FrozenLake-v1'])
+def test_episodes_begun_while_waiting_for_actions_change_no_step(env_id, seed):
+    """CartPole restarts early (its restarts and steps draw apart), FrozenLake as before; both alike."""
+    early, usual = _run(env_id, 16, seed, early=True), _run(env_id, 16, seed, early=False)
+    assert sum(int(ended.sum()) for ended in usual[3::5]) >= 20  # episodes ended: restarts were exercised
+    assert all(np.array_equal(mine, theirs) for mine, theirs in zip(early, usual))

@@ -6,6 +6,10 @@ of them; ``step(actions)`` advances all of them and returns arrays of shape
 next-step autoreset): the step after a terminated or truncated one returns the
 first observation of a new episode, with reward 0, and the action given for it
 is ignored. Time limits are applied here, so every env truncates the same way.
+
+An env whose restarts draw from other generators than its steps (``restarts_apart``) can start the
+next step's new episodes early, with ``start_ended_episodes()``: an env node does so while it waits for
+the actions, off the round trip, and every draw stays the same.
 """
 
 from __future__ import annotations
@@ -40,6 +44,8 @@ class BatchEnv:
     action_low: np.ndarray | None = None
     action_high: np.ndarray | None = None
     """The box of continuous actions (one bound per action column), or None for discrete actions."""
+    restarts_apart = False
+    """Whether ``_reset_rows`` draws from nothing ``_transition`` draws from, so restarts may come early."""
 
     def __init__(
         self, *, num_envs: int, observation_size: int, num_actions: int | None,
@@ -54,6 +60,8 @@ class BatchEnv:
         self.np_random = np.random.default_rng()
         self.episode_step = np.zeros(num_envs, dtype=np.int64)
         self._ended = np.zeros(num_envs, dtype=bool)
+        self._restarted = np.zeros(num_envs, dtype=bool)
+        """envs whose new episode ``start_ended_episodes`` already began, for the next step to return"""
 
     def _reset_rows(self, rows: np.ndarray) -> None:
         """Start new episodes in the given envs, drawing from ``self.np_random``."""
@@ -74,7 +82,18 @@ class BatchEnv:
         self._reset_rows(np.arange(self.num_envs))
         self.episode_step[:] = 0
         self._ended[:] = False
+        self._restarted[:] = False
         return self._observe()
+
+    def start_ended_episodes(self) -> None:
+        """Begin now the new episodes of the envs that ended, which the next step returns whatever its actions.
+
+        Only for envs that are ``restarts_apart``: elsewhere the next step restarts them, as always.
+        """
+        waiting = self._ended & ~self._restarted
+        if self.restarts_apart and waiting.any():
+            self._reset_rows(np.flatnonzero(waiting))
+            self._restarted |= waiting
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Advance every env by one step; envs that ended on the last step start anew instead."""
@@ -89,8 +108,10 @@ class BatchEnv:
         terminated = result.terminated & active
         truncated = truncated & active
         if restarting.any():
-            rows = np.flatnonzero(restarting)
-            self._reset_rows(rows)
-            self.episode_step[rows] = 0
+            late = restarting & ~self._restarted
+            if late.any():
+                self._reset_rows(np.flatnonzero(late))
+            self.episode_step[restarting] = 0
+            self._restarted[:] = False
         self._ended = terminated | truncated
         return StepResult(self._observe(), reward, terminated, truncated, restarting)

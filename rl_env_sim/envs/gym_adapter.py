@@ -65,7 +65,13 @@ def gym_model(env: gym.Env) -> TabularModel | None:
 
 
 class GymLoopEnv(BatchEnv):
-    """N Gymnasium instances for envs without a tabular model."""
+    """N Gymnasium instances for envs without a tabular model.
+
+    A restart draws its seed from ``np_random`` and the instance's own generator; a step only from the
+    instance's, and an ended instance is not stepped: restarts may come early (``restarts_apart``).
+    """
+
+    restarts_apart = True
 
     def __init__(self, env_id: str, num_envs: int, max_episode_steps: int | None, options: dict) -> None:
         self.envs = [_make(env_id, options).unwrapped for _ in range(num_envs)]
@@ -96,9 +102,9 @@ class GymLoopEnv(BatchEnv):
     def _transition(self, actions: np.ndarray, active: np.ndarray) -> StepResult:
         # One conversion of all actions and one copy of all observations per batch step; the loop itself
         # only calls each env's step, as Gymnasium's SyncVectorEnv does.
-        rows = np.flatnonzero(active).tolist()
+        rows = np.flatnonzero(active)  # an index array: numpy assigns through one faster than through a list
         taken, envs = self._actions(actions.reshape(self.num_envs, -1)), self.envs
-        outcomes = [envs[row].step(taken[row]) for row in rows]
+        outcomes = [envs[row].step(taken[row]) for row in rows.tolist()]
         reward = np.zeros(self.num_envs)
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.zeros(self.num_envs, dtype=bool)
