@@ -59,7 +59,7 @@ JUNK_ID = st.sampled_from([-1.0, 0.5, 2.0**53, 2.0**53 - 1, -0.0, NAN, INF, -INF
 JUNK_FLAG = st.sampled_from([0.5, 2.0, -1.0, NAN, INF, 1.0])  # 1.0 is junk on step 0 only
 JUNK_REWARD = st.sampled_from([NAN, INF, -INF, 1e308, 1.5])  # 1.5 is junk on step 0 only
 JUNK_STATE = st.sampled_from([-1.0, 0.5, 2.5, 6.0, 1e300, NAN, -INF])
-JUNK_VALUE = st.sampled_from([NAN, INF, -INF, -1.0, 0.5, 2.5, 3.0, 6.0, 1e300])
+JUNK_VALUE = st.sampled_from([NAN, INF, -INF, -1.0, 0.5, 1.2, 2.5, 3.0, 6.0, -3.0, -6.0, 1e300])
 JUNK_SCALAR = {'episode': JUNK_ID, 'step': JUNK_ID, 'reward': JUNK_REWARD, 'terminated': JUNK_FLAG,
                'truncated': JUNK_FLAG}
 """Junk by column name (env_index has its own); a scalar column not named here gets ``JUNK_VALUE``."""
@@ -85,9 +85,13 @@ def problems(draw, with_info: bool = False) -> Problem:
     spans = draw(st.lists(st.tuples(st.integers(0, 6), st.integers(1, 3)), min_size=1, max_size=3))
     info = None
     if with_info or draw(st.integers(0, 4)):
+        num_actions = draw(st.sampled_from([3, None, 3]))
+        box = None if num_actions else draw(st.sampled_from([None, (-2.0, 2.0), (-5.0, 0.5)]))  # continuous: a box?
         info = EnvInfo(env='prop', num_envs=spans[0][1], first_env_index=spans[0][0],
-                       observation_size=observation_size, action_size=action_size,
-                       num_actions=draw(st.sampled_from([3, None, 3])), num_states=draw(st.sampled_from([6, None, 6])))
+                       observation_size=observation_size, action_size=action_size, num_actions=num_actions,
+                       num_states=draw(st.sampled_from([6, None, 6])),
+                       action_low=None if box is None else [box[0]] * action_size,
+                       action_high=None if box is None else [box[1]] * action_size)
     envs, ranges = None, None
     if draw(st.booleans()):
         envs = EnvRanges()
@@ -128,12 +132,20 @@ def env_index(problem: Problem) -> st.SearchStrategy:
     return st.sampled_from([float(index) for first, limit in problem.ranges for index in range(first, limit)])
 
 
+def good_action(info: EnvInfo | None) -> st.SearchStrategy:
+    """A discrete action in range, or a continuous one inside the box when there is one."""
+    if info and info.num_actions:
+        return st.sampled_from([0.0, 1.0, 2.0])
+    return st.floats(-5, 5) if info is None or info.action_low is None else st.floats(info.action_low[0],
+                                                                                       info.action_high[0])
+
+
 def step_row(draw, problem: Problem, action_size: int, observation_size: int, noisy: bool) -> list[float]:
     info = problem.info
     # Step 0 (a reset) one row in six: hypothesis leans to small integers, so they are listed.
     small_id, step = st.integers(0, 8).map(float), st.sampled_from([3.0, 1.0, 2.0, 5.0, 0.0, 2.0**53 - 1])
     flag = st.sampled_from([0.0, 1.0])
-    action = st.sampled_from([0.0, 1.0, 2.0]) if info and info.num_actions else st.floats(-5, 5)
+    action = good_action(info)
     observation = st.integers(0, 5).map(float) if info and info.num_states else st.floats(-5, 5)
     good = {'env_index': env_index(problem), 'episode': small_id, 'step': step, 'terminated': flag, 'truncated': flag}
     return ([cell(draw, good.get(name, st.floats(-10, 10)), junk_for(column, 'step'), noisy)
@@ -144,7 +156,7 @@ def step_row(draw, problem: Problem, action_size: int, observation_size: int, no
 
 def action_row(draw, problem: Problem, action_size: int, noisy: bool) -> list[float]:
     info = problem.info
-    action = st.sampled_from([0.0, 1.0, 2.0]) if info and info.num_actions else st.floats(-5, 5)
+    action = good_action(info)
     propensity = st.sampled_from([NAN, 0.025, 0.5, 1.0]) if info and info.num_actions else st.floats(0, 5)
     exploration = st.sampled_from([NAN, 0.0, 0.1, 1.0])
     return ([cell(draw, st.integers(0, 8).map(float), JUNK_ID, noisy) for _ in ACTION_COLUMNS]
@@ -292,6 +304,9 @@ def action_space_broken(action: list[float], info: EnvInfo | None) -> set[str]:
     broken = set() if below(action, None) else {'action not finite'}
     if info is not None and not below(action, info.num_actions):
         broken.add('action out of range')
+    if info is not None and info.action_low is not None and any(
+            value < low or value > high for value, low, high in zip(action, info.action_low, info.action_high)):
+        broken.add('action out of bounds')  # NaN is outside no box: it is only not finite
     return broken
 
 

@@ -35,6 +35,7 @@ from msg_bridge.contract.layouts import (
     TERMINATED,
     TRUNCATED,
 )
+from msg_bridge.contract.quick_checks import PROBABILITY_SLACK, actions_clean, steps_clean
 from msg_bridge.errors import InvalidMessage
 
 
@@ -162,7 +163,7 @@ def step_faults(rows: np.ndarray, action_size: int, info: EnvInfo | None = None,
 
     :param envs: the env index ranges to accept (a learner hearing several env nodes); else ``info``'s own.
     """
-    if _clean_steps(rows, action_size, info, envs):
+    if steps_clean(rows, action_size, info, envs):
         return RowFaults(np.ones(len(rows), dtype=bool))
     faults = _Faults(len(rows), what)
     faults.ids(rows[:, ENV_INDEX], 'env_index')
@@ -187,66 +188,6 @@ def step_faults(rows: np.ndarray, action_size: int, info: EnvInfo | None = None,
     return faults.result
 
 
-def _clean_steps(rows: np.ndarray, action_size: int, info: EnvInfo | None, envs: EnvRanges | None) -> bool:
-    """A quick yes for the usual message, every row good; the per-kind pass of ``step_faults`` is the definition.
-
-    A handful of whole-array reductions (per-column min, max and integrality against per-column bounds) instead
-    of one pass per kind: the learner and the Gymnasium client pay this on every message.
-    """
-    if info is None or info.num_actions is None or not len(rows):
-        return False
-    action = slice(ACTION, ACTION + action_size)
-    first = rows[:, STEP] == 0
-    if first.any():
-        if not (np.isnan(rows[first, action]).all() and not rows[first, REWARD:TRUNCATED + 1].any()):
-            return False
-        rows = rows.copy()
-        rows[first, action] = 0  # a reset row's NaN action is checked above, and nothing else checks it
-    if envs is not None and not envs.contains(rows[:, ENV_INDEX]).all():
-        return False
-    above, below, real = _step_bounds(info, action_size, rows.shape[1], envs is None)
-    return bool((rows.min(axis=0) > above).all() and (rows.max(axis=0) < below).all()
-                and ((rows == np.floor(rows)).all(axis=0) | real).all())
-
-
-_STEP_BOUNDS: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-
-
-def _step_bounds(info: EnvInfo, action_size: int, width: int, own_range: bool):
-    """Per column of a step row: what every value must be above and below, and which columns need no integer.
-
-    NaN fails both comparisons and infinity one of them, so these bounds also say "finite".
-    """
-    key = (info.first_env_index, info.env_limit, info.num_actions, info.num_states, action_size, width, own_range)
-    if key not in _STEP_BOUNDS:
-        above, below, real = np.full(width, -1.0), np.full(width, float(MAX_EXACT_ID)), np.zeros(width, dtype=bool)
-        if own_range:
-            above[ENV_INDEX], below[ENV_INDEX] = info.first_env_index - 1, info.env_limit
-        above[REWARD], below[REWARD], real[REWARD] = -np.inf, np.inf, True
-        below[TERMINATED:TRUNCATED + 1] = 2
-        below[ACTION:ACTION + action_size] = info.num_actions
-        if info.num_states is not None:
-            below[ACTION + action_size:] = info.num_states
-        else:
-            above[ACTION + action_size:], below[ACTION + action_size:] = -np.inf, np.inf
-            real[ACTION + action_size:] = True
-        if len(_STEP_BOUNDS) >= 64:  # a node hears few layouts; never let them pile up
-            _STEP_BOUNDS.clear()
-        _STEP_BOUNDS[key] = above, below, real
-    return _STEP_BOUNDS[key]
-
-
-def _in_range(values: np.ndarray, limit: int) -> bool:
-    """Every value an integer in [0, limit) (NaN is not: it fails the comparisons of min and max)."""
-    if not values.size:
-        return True
-    return bool(values.min() >= 0 and values.max() < limit and (values == np.floor(values)).all())
-
-
-PROBABILITY_SLACK = 1e-9
-"""How far past 1 a discrete action's propensity may round (a peer's sum of float probabilities)."""
-
-
 def _propensity_bad(propensity: np.ndarray, info: EnvInfo | None) -> np.ndarray:
     """Rows whose propensity is neither NaN (unknown) nor a finite number >= 0 (<= 1 for discrete actions)."""
     limit = 1.0 + PROBABILITY_SLACK if info is not None and info.num_actions is not None else np.inf
@@ -258,28 +199,11 @@ def _exploration_bad(exploration: np.ndarray) -> np.ndarray:
     return ~(np.isnan(exploration) | ((exploration >= 0.0) & (exploration <= 1.0)))
 
 
-def _clean_actions(rows: np.ndarray, info: EnvInfo | None) -> bool:
-    """A quick yes for the usual action message, every row good; ``action_faults``' passes are the definition."""
-    if info is None or not len(rows):
-        return False
-    action = rows[:, len(ACTION_COLUMNS):-len(ACTION_TRAILING)]
-    if not _in_range(rows[:, :len(ACTION_COLUMNS)], MAX_EXACT_ID) or _propensity_bad(rows[:, PROPENSITY], info).any() \
-            or _exploration_bad(rows[:, EXPLORATION]).any():
-        return False
-    if info.num_actions is not None:
-        return _in_range(action, info.num_actions)
-    if not np.isfinite(action).all():
-        return False
-    if info.action_low is None or action.shape[1] != len(info.action_low):
-        return True
-    return bool((action >= np.asarray(info.action_low)).all() and (action <= np.asarray(info.action_high)).all())
-
-
 def action_faults(rows: np.ndarray, info: EnvInfo | None = None, what: str = 'action message') -> RowFaults:
     """Check action rows (N, 3 + K + 2): integral ids, actions finite and, when discrete, in range, the
     propensity NaN (unknown) or a number >= 0, at most 1 for discrete actions, and the exploration rate NaN
     (unknown) or in [0, 1]."""
-    if _clean_actions(rows, info):
+    if actions_clean(rows, info):
         return RowFaults(np.ones(len(rows), dtype=bool))
     faults = _Faults(len(rows), what)
     faults.ids(rows[:, ENV_INDEX], 'env_index')
