@@ -208,20 +208,23 @@ class RosVectorEnv(VectorEnv):
             raise RuntimeError('step() before reset(): call reset() first')
         rows = self._action_rows(actions)
         current = self.current
-        ended = current.terminated | current.truncated
-
-        def follows(batch: StepBatch) -> bool:
-            """Every env one step on, or, where its episode ended, at the first step of the next."""
-            on = (batch.episode == current.episode) & (batch.step == current.step + 1)
-            restarted = ended & (batch.episode == current.episode + 1) & (batch.step == 0)
-            return bool((on | restarted).all())
-
         if time.monotonic() - self.heard_at > TAKE_REPEATS_AFTER:
             self.link.executor.spin_once(timeout_sec=0)
         self.link.steps.clear()  # before the action, whatever came repeats the current step: not to be answered
         self.sent = self.action_wire.encode(action_rows(ActionBatch(current.env_index, current.episode, current.step,
                                                                     rows)))
         self.link.actions.publish(self.sent)
+        # Worked out while the env node steps: every env one step on or, where its episode ended, at step 0 of
+        # the next one (an ended episode that goes on instead is taken too).
+        ended = current.terminated | current.truncated
+        episode, step = current.episode + ended, np.where(ended, 0, current.step + 1)
+
+        def follows(batch: StepBatch) -> bool:
+            if np.array_equal(batch.step, step) and np.array_equal(batch.episode, episode):
+                return True
+            on = (batch.episode == current.episode) & (batch.step == current.step + 1)
+            return bool((on | ended & (batch.episode == current.episode + 1) & (batch.step == 0)).all())
+
         batch = self._wait(follows, 'the step answering the action')
         self.sent = None
         return (self._observations(batch), batch.reward.copy(), batch.terminated.copy(), batch.truncated.copy(),
@@ -236,12 +239,12 @@ class RosVectorEnv(VectorEnv):
         if values.shape != self.action_space.shape:
             raise ValueError(f'actions of shape {values.shape}: the action space is {self.action_space}')
         space = self.single_action_space
-        bad = ~np.isfinite(values)
-        if isinstance(space, gym.spaces.Discrete):
-            bad |= (values != np.round(values)) | (values < space.start) | (values >= space.start + space.n)
+        if isinstance(space, gym.spaces.Discrete):  # NaN fails every comparison, infinity one of them
+            good = (values >= space.start) & (values < space.start + space.n) & (values == np.floor(values))
         else:
-            bad |= (values < space.low) | (values > space.high)
-        if bad.any():
+            good = (values >= space.low) & (values <= space.high) & np.isfinite(values)
+        if not good.all():
+            bad = ~good
             env = int(np.flatnonzero(bad.reshape(self.num_envs, -1).any(axis=1))[0])
             raise ValueError(f'action {np.asarray(actions)[env].tolist()!r} of env {env} is not in {space}')
         return values.reshape(self.num_envs, -1)
