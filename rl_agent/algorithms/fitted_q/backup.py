@@ -30,7 +30,13 @@ import numpy as np
 from msg_bridge.transitions import Transitions
 from rl_agent.algorithms.fitted_q.action_sets import ActionSetQ
 from rl_agent.algorithms.fitted_q.config import FittedQConfig
-from rl_agent.algorithms.fitted_q.datasets import DistinctStates, action_indices, episode_starts, split_by_episode
+from rl_agent.algorithms.fitted_q.datasets import (
+    DistinctStates,
+    action_indices,
+    episode_start_rows,
+    episode_starts,
+    split_by_episode,
+)
 from rl_agent.algorithms.fitted_q.qfunctions import QFunction
 from rl_agent.algorithms.fitted_q.registry import make_regressor
 from rl_agent.algorithms.fitted_q.regressors import Regressor
@@ -135,8 +141,8 @@ def _next_values(values: np.ndarray, rows: BackupRows, next_action: np.ndarray |
     return values[rows.states.there, next_action]
 
 
-def _start_value(q: QFunction, starts: np.ndarray | None) -> float:
-    return float(row_max(q.values(starts)).mean()) if starts is not None and len(starts) else math.nan
+def _start_value(values: np.ndarray, starts: np.ndarray | None) -> float:
+    return float(row_max(values[starts]).mean()) if starts is not None and len(starts) else math.nan
 
 
 def run_backups(rows: BackupRows, regressor: Regressor, config: FittedQConfig, next_action: np.ndarray | None, *,
@@ -153,7 +159,8 @@ def run_backups(rows: BackupRows, regressor: Regressor, config: FittedQConfig, n
         evaluated policy's action at the next state of every row (N,), or its
         probabilities of every action there (N, A).
     :param progress: called with each iteration's record (a progress bar).
-    :param starts: start observations whose greedy value each record reports (``start_value``).
+    :param starts: the start states whose greedy value each record reports (``start_value``), as indices
+        into ``rows.states.unique``: their values are among those the iteration computes anyway.
     """
     split, states, actions = rows.split, rows.states, rows.actions
     values = np.zeros((len(states.unique), rows.num_actions))  # Q_0 = 0 at every distinct state
@@ -171,7 +178,7 @@ def run_backups(rows: BackupRows, regressor: Regressor, config: FittedQConfig, n
         previous = fitted[:split]
         record = IterationRecord(iteration, _mse(error[:split]), _mse(error[split:]),
                                  _relative(error[split:], target[split:]), change, time.perf_counter() - started,
-                                 _start_value(q, starts))
+                                 _start_value(values, starts))
         history.append(record)
         if progress is not None:
             progress(record)
@@ -202,12 +209,16 @@ def fitted_q_iteration(data: Transitions, config: FittedQConfig, num_actions: in
         then the recorded continuous ones, and Q's columns (the max, the greedy choice) are the candidates.
     """
     holdout = split_by_episode(data, config.holdout, config.seed)
-    ordered = Transitions.concatenate([data.select(~holdout), data.select(holdout)])  # training rows first
+    order = np.concatenate([np.flatnonzero(~holdout), np.flatnonzero(holdout)])  # training rows first
+    ordered = data.select(order)
     rows = BackupRows.of(ordered, int(np.count_nonzero(~holdout)), num_actions, action_set)
+    place = np.empty(len(order), dtype=np.int64)
+    place[order] = np.arange(len(order))  # each row of data's row in ordered
+    starts = rows.states.here[place[episode_start_rows(data)]]
     regressor = make_regressor(config, ordered.observation[:rows.split], rows.actions[:rows.split], num_actions,
                                num_states, action_set)
     run = run_backups(rows, regressor, config, None, patience=config.patience, progress=progress,
-                      starts=episode_starts(data))
+                      starts=starts)
     return FitResult(run.q, run.history, run.best_iteration, run.stopped, holdout, config, num_actions)
 
 

@@ -92,10 +92,15 @@ def split_by_episode(data: Transitions, fraction: float, seed: int) -> np.ndarra
     return chosen[inverse]
 
 
+def episode_start_rows(data: Transitions) -> np.ndarray:
+    """Row of the first recorded move of each episode, in row order."""
+    _, first = np.unique(np.column_stack([data.env_index, data.episode]), axis=0, return_index=True)
+    return np.sort(first)
+
+
 def episode_starts(data: Transitions) -> np.ndarray:
     """Observations at the first recorded move of each episode (the start states, for a whole recording)."""
-    _, first = np.unique(np.column_stack([data.env_index, data.episode]), axis=0, return_index=True)
-    return data.observation[np.sort(first)]
+    return data.observation[episode_start_rows(data)]
 
 
 def episode_returns(data: Transitions, only_ended: bool = True) -> np.ndarray:

@@ -110,17 +110,16 @@ class PerAction:
         self.inputs = [np.ascontiguousarray(observation[rows], dtype=dtype) for rows in self.rows]
 
 
-def _in_row_chunks(predict: Callable[[np.ndarray], np.ndarray], threads: int,
+def _in_row_chunks(predict: Callable[[np.ndarray], np.ndarray], pool: ThreadPoolExecutor | None, threads: int,
                    dtype: type) -> Callable[[np.ndarray], np.ndarray]:
-    """``predict`` on row chunks in threads (trees walk rows without the GIL). A row's values do not depend
-    on the chunks, so neither does the result on the thread count."""
+    """``predict`` on row chunks in ``pool``'s threads (trees walk rows without the GIL); with no pool, in this
+    one. A row's values do not depend on the chunks, so neither does the result on the thread count."""
 
     def chunked(observation: np.ndarray) -> np.ndarray:
         inputs = np.ascontiguousarray(observation, dtype=dtype)
-        if threads == 1 or len(inputs) < 2 * threads * SMALL_BATCH:
+        if pool is None or len(inputs) < 2 * threads * SMALL_BATCH:
             return predict(inputs)
-        with ThreadPoolExecutor(threads) as pool:
-            return np.vstack(list(pool.map(predict, np.array_split(inputs, threads))))
+        return np.vstack(list(pool.map(predict, np.array_split(inputs, threads))))
 
     return chunked
 
@@ -146,6 +145,9 @@ class ExtraTreesRegressor:
 
         self.tree_class = Tree  # imported here, so no iteration's time counts the import
         self.config, self.threads = config, _threads(config.n_jobs)
+        # One pool for every fit and prediction of the run (threads started once, not twice an iteration);
+        # with one thread, none: the trees are built inline.
+        self.pool = ThreadPoolExecutor(self.threads, 'extra_trees') if self.threads > 1 else None
         self.data = PerAction(observation, action, num_actions, np.float32)
         self.seeds = [np.random.RandomState(config.seed + a).randint(MAX_INT, size=config.trees)
                       for a in range(num_actions)]
@@ -157,8 +159,7 @@ class ExtraTreesRegressor:
 
     def fit(self, target: np.ndarray) -> ForestQ:
         jobs = [(a, int(seed)) for a, seeds in enumerate(self.seeds) for seed in seeds]
-        with ThreadPoolExecutor(self.threads) as pool:
-            trees = list(pool.map(lambda job: self._tree(*job, target), jobs))
+        trees = list((self.pool.map if self.pool else map)(lambda job: self._tree(*job, target), jobs))
         count = self.config.trees
         forests = [trees[a * count:(a + 1) * count] for a in range(len(self.seeds))]
 
@@ -167,7 +168,7 @@ class ExtraTreesRegressor:
             return np.column_stack([sum(tree.predict(inputs, check_input=False) for tree in forest) / len(forest)
                                     for forest in forests])
 
-        return ForestQ(lambda: export_forests(forests), _in_row_chunks(predict, self.threads, np.float32))
+        return ForestQ(lambda: export_forests(forests), _in_row_chunks(predict, self.pool, self.threads, np.float32))
 
 
 class HistBoostingRegressor:
