@@ -72,8 +72,12 @@ def train(spec: BagSpec, env: dict[str, str], work: Path) -> Path:
     return policy
 
 
+STAGING = '.recording'
+"""Where ``record`` writes a bag until it holds every step (under the output folder, so the move is a rename)."""
+
+
 def learner_steps(learner: NodeProcess) -> int:
-    found = re.findall(r'steps=(\d+)', learner.output())
+    found = re.findall(r'\bsteps=(\d+)', learner.output())  # not missing_steps=
     return int(found[-1]) if found else 0
 
 
@@ -83,10 +87,14 @@ def record(spec: BagSpec, out: Path, domain: int, work: Path) -> Path:
                           'log_every': 50, **RANDOM}
     if spec.trained:
         learner_parameters = {'mode': 'eval', 'policy_path': str(train(spec, env, work)), 'log_every': 50}
-    target = out / spec.name
-    if target.exists():
-        shutil.rmtree(target)
-    recorder = NodeProcess.node('recorder', {'output': str(target)}, env, work)
+    # Recorded into a staging folder and moved into place only once every step is in: a recording cut short
+    # (a timeout, a learner that died) also closes its bag cleanly, and must never pass for the whole one.
+    target, staged = out / spec.name, out / STAGING / spec.name
+    for path in (target, staged):
+        if path.exists():
+            shutil.rmtree(path)
+    staged.parent.mkdir(parents=True, exist_ok=True)
+    recorder = NodeProcess.node('recorder', {'output': str(staged)}, env, work)
     nodes = [recorder, NodeProcess.node('env_sim', {'env': spec.env, 'num_envs': spec.num_envs, 'seed': 2}, env,
                                         work)]
     try:
@@ -96,13 +104,20 @@ def record(spec: BagSpec, out: Path, domain: int, work: Path) -> Path:
         nodes.append(learner)
         wait_until(lambda: learner_steps(learner) >= spec.steps or learner.process.poll() is not None, 600,
                    f'{spec.steps} steps of {spec.name}')
+        steps = learner_steps(learner)
         learner.stop()
         recorder.stop()
     finally:
         for node in reversed(nodes):
             node.stop()
+    if steps < spec.steps:
+        raise RuntimeError(f'{spec.name}: the learner stopped after {steps} of {spec.steps} steps; the cut recording '
+                           f'stays in {staged}:\n{learner.output()[-2000:]}')
     if 'dropped step rows' not in recorder.output():
         raise RuntimeError(f'recorder of {spec.name} did not close cleanly:\n{recorder.output()[-2000:]}')
+    staged.rename(target)
+    if not any(staged.parent.iterdir()):
+        staged.parent.rmdir()
     return target
 
 
