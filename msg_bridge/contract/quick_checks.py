@@ -86,38 +86,36 @@ def _step_bounds(info: EnvInfo, action_size: int, width: int, own_range: bool) -
 def actions_clean(rows: np.ndarray, info: EnvInfo | None) -> bool:
     """Whether every action row is good (``validators.action_faults`` finds none).
 
-    Every value against its column's inclusive bounds, elementwise: at the sizes of the loop that is
-    cheaper than a minimum and a maximum per column. The propensity and exploration columns may be NaN
-    (unknown) in any row, so there a value is only refused for being past a bound.
+    Every value against its column's inclusive bounds and, where the column holds integers, its floor,
+    elementwise over the whole rows (cheaper than per-column minima at every size of the loop). The
+    propensity and exploration columns may also be NaN (unknown) in any row.
     """
     if info is None or not len(rows):
         return False
-    width, trailing = rows.shape[1], len(ACTION_TRAILING)
-    lowest, highest, most, integral = _cached(
-        ('action', info.num_actions, tuple(info.action_low or ()), tuple(info.action_high or ()), width),
-        lambda: _action_bounds(info, width))
-    head, tail = rows[:, :-trailing], rows[:, -trailing:]
-    whole = rows[:, :integral]
-    return bool(((head >= lowest) & (head <= highest)).all()  # NaN fails both comparisons, infinity one
-                and not ((tail < 0.0) | (tail > most)).any()  # NaN is past no bound
-                and (whole == np.floor(whole)).all())
+    lowest, highest, real, unknown = _cached(
+        ('action', info.num_actions, tuple(info.action_low or ()), tuple(info.action_high or ()), rows.shape[1]),
+        lambda: _action_bounds(info, rows.shape[1]))
+    good = (rows >= lowest) & (rows <= highest) & ((rows == np.floor(rows)) | real)  # NaN fails, infinity too
+    return bool(good.all() or (good | unknown & np.isnan(rows)).all())
 
 
-def _action_bounds(info: EnvInfo, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Per column of an action row: the lowest and highest value allowed before the trailing columns, the
-    highest in the trailing ones (their lowest is 0), and how many leading columns hold integers (the ids,
-    and a discrete action)."""
+def _action_bounds(info: EnvInfo, width: int) -> tuple[np.ndarray, ...]:
+    """Per column of an action row: the lowest and highest value allowed, whether it may hold a fraction, and
+    whether it may be NaN (the trailing columns)."""
     head = width - len(ACTION_TRAILING)
     action = slice(len(ACTION_COLUMNS), head)
-    lowest, highest = np.full(head, 0.0), np.full(head, float(MAX_EXACT_ID - 1))
-    integral = len(ACTION_COLUMNS)
+    lowest, highest = np.zeros(width), np.full(width, float(MAX_EXACT_ID - 1))
+    real, unknown = np.zeros(width, dtype=bool), np.zeros(width, dtype=bool)
+    real[head:] = unknown[head:] = True
     if info.num_actions is not None:
         highest[action] = info.num_actions - 1
-        integral = head
-    elif info.action_low is not None and len(info.action_low) == head - len(ACTION_COLUMNS):
-        lowest[action] = np.clip(info.action_low, -LARGEST, LARGEST)
-        highest[action] = np.clip(info.action_high, -LARGEST, LARGEST)
     else:
-        lowest[action], highest[action] = -LARGEST, LARGEST
-    propensity = 1.0 + PROBABILITY_SLACK if info.num_actions is not None else LARGEST
-    return lowest, highest, np.array([propensity, 1.0]), integral  # the propensity, the exploration rate
+        real[action] = True
+        if info.action_low is not None and len(info.action_low) == head - len(ACTION_COLUMNS):
+            lowest[action] = np.clip(info.action_low, -LARGEST, LARGEST)
+            highest[action] = np.clip(info.action_high, -LARGEST, LARGEST)
+        else:
+            lowest[action], highest[action] = -LARGEST, LARGEST
+    highest[head] = 1.0 + PROBABILITY_SLACK if info.num_actions is not None else LARGEST  # the propensity
+    highest[head + 1] = 1.0  # the exploration rate
+    return lowest, highest, real, unknown
