@@ -76,8 +76,14 @@ class TabularEnv(BatchEnv):
                          max_episode_steps=max_episode_steps, name=name)
         self.model = model
         self.num_states = model.num_states
-        self._cumulative = np.cumsum(model.probability, axis=2)
-        self._cumulative[..., -1] = 1.0
+        cumulative = np.cumsum(model.probability, axis=2)
+        cumulative[..., -1] = 1.0
+        # Each (s, a)'s outcomes as one row of flat tables: a step gathers rows with one take each, which
+        # numpy does several times faster than indexing the (S, A, M) arrays by a tuple.
+        self._width = cumulative.shape[2]
+        self._cumulative = cumulative.reshape(-1, self._width)
+        self._next_state, self._reward = model.next_state.ravel(), model.reward.ravel().astype(np.float64)
+        self._terminated = model.terminated.ravel()
         self.state = np.zeros(num_envs, dtype=np.int64)
 
     def _reset_rows(self, rows: np.ndarray) -> None:
@@ -88,16 +94,14 @@ class TabularEnv(BatchEnv):
 
     def _transition(self, actions: np.ndarray, active: np.ndarray) -> StepResult:
         # Ended rows step too (it is cheaper than masking); the base ignores them.
-        actions = actions.astype(np.int64).reshape(-1)
-        cumulative = self._cumulative[self.state, actions]
+        pair = self.state * self.num_actions + actions.astype(np.int64).reshape(-1)  # the (s, a) row
         draw = self.np_random.random(self.num_envs)
-        outcome = (draw[:, None] >= cumulative).sum(axis=1)
-        outcome = np.minimum(outcome, cumulative.shape[1] - 1)
-        index = (self.state, actions, outcome)
-        self.state = self.model.next_state[index]
+        outcome = np.count_nonzero(draw[:, None] >= self._cumulative.take(pair, axis=0), axis=1)
+        index = pair * self._width + np.minimum(outcome, self._width - 1)
+        self.state = self._next_state.take(index)
         return StepResult(
             observation=self._observe(),
-            reward=self.model.reward[index].astype(np.float64),
-            terminated=self.model.terminated[index].copy(),
+            reward=self._reward.take(index),
+            terminated=self._terminated.take(index),
             truncated=np.zeros(self.num_envs, dtype=bool),
         )
