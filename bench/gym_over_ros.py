@@ -101,10 +101,12 @@ def ppo_rate(env, seconds: float) -> float:
     """
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     torch.set_num_threads(1)
     model = PPO('MlpPolicy', env, n_steps=32, batch_size=min(256, 32 * env.num_envs), n_epochs=20,
                 gae_lambda=0.8, gamma=0.98, ent_coef=0.0, learning_rate=0.001, seed=SEED, device='cpu')
+    model.set_logger(Logger(None, []))  # SB3 would make a log folder in /tmp at each learn() call
     chunk = 32 * env.num_envs
     model.learn(chunk)  # warm-up: the first rollout and update
     steps, start = 0, time.perf_counter()

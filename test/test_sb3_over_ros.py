@@ -82,6 +82,7 @@ def train_ppo_and_evaluate(launch, seed: int) -> tuple[np.ndarray, float]:
     """PPO trained for STEPS steps over 8 CartPole envs; its greedy returns on 20 fresh ones, and the training time."""
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     from rl_agent.sb3_vec_env import RosSb3VecEnv
 
@@ -93,6 +94,7 @@ def train_ppo_and_evaluate(launch, seed: int) -> tuple[np.ndarray, float]:
         model = PPO('MlpPolicy', env, n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20,
                     ent_coef=0.0, learning_rate=lambda left: 0.001 * left, clip_range=lambda left: 0.2 * left,
                     seed=seed, device='cpu')
+        model.set_logger(Logger(None, []))  # not SB3's own, which makes a log folder in /tmp
         started = time.monotonic()
         model.learn(STEPS)
         trained = time.monotonic() - started
