@@ -180,18 +180,24 @@ class HistBoostingRegressor:
 
     def __init__(self, observation: np.ndarray, action: np.ndarray, num_actions: int, config: FittedQConfig):
         from sklearn.ensemble import HistGradientBoostingRegressor as Boosting
+        from threadpoolctl import ThreadpoolController
 
         self.model_class, self.config, self.threads = Boosting, config, _threads(config.n_jobs)
         self.data = PerAction(observation, action, num_actions, np.float64)
         # Its OpenMP loops pay a start-up per tree node, which on fewer rows than this costs more than they
         # share (ten times the one-thread time on 2.4k rows of a loaded 2-core machine); the fit is the same.
         self.many_rows = min(len(rows) for rows in self.data.rows) >= OPENMP_ROWS
+        # Found once: threadpoolctl's threadpool_limits looks the libraries up again at every call (~2 ms; the
+        # models' own fits on side-by-side threads gain nothing on a few thousand rows, their Python holds the GIL).
+        self.controller = ThreadpoolController()
+
+    def _openmp(self, rows: int):
+        """OpenMP's thread count for work on ``rows`` rows."""
+        return self.controller.limit(limits=self.threads if rows >= OPENMP_ROWS else 1, user_api='openmp')
 
     def fit(self, target: np.ndarray) -> BoostedQ:
-        from threadpoolctl import threadpool_limits
-
         models = []
-        with threadpool_limits(self.threads if self.many_rows else 1, user_api='openmp'):
+        with self._openmp(OPENMP_ROWS if self.many_rows else 0):
             for a, (rows, inputs) in enumerate(zip(self.data.rows, self.data.inputs)):
                 model = self.model_class(max_iter=self.config.boosting_rounds, learning_rate=self.config.learning_rate,
                                          max_leaf_nodes=self.config.leaves, early_stopping=False,
@@ -199,7 +205,7 @@ class HistBoostingRegressor:
                 models.append(model.fit(inputs, target[rows]))
 
         def predict(observation: np.ndarray) -> np.ndarray:
-            with threadpool_limits(self.threads if len(observation) >= OPENMP_ROWS else 1, user_api='openmp'):
+            with self._openmp(len(observation)):
                 return np.column_stack([model.predict(observation) for model in models])
 
         return BoostedQ(lambda: export_boosting(models), predict)
