@@ -234,15 +234,20 @@ def test_a_box_action_env_runs_through_the_loop_adapter_and_announces_its_bounds
 
 
 def _run(env_id: str, num_envs: int, seed: int, early: bool) -> list[np.ndarray]:
-    """Every output of 150 random steps, with or without the new episodes begun between steps."""
+    """Every output of 150 random steps, with or without the new episodes begun between steps, and of a reset
+    without a seed after every step that ended an episode, one time in four (``RosEnv``'s way)."""
     env = make_env(env_id, num_envs)
     outputs = [env.reset(seed=seed)]
     actions = np.random.default_rng(seed + 1).integers(2, size=(150, num_envs))
-    for row in actions:
+    for number, row in enumerate(actions):
         if early:
             env.start_ended_episodes()
         result = env.step(row)
         outputs += [result.observation, result.reward, result.terminated, result.truncated, result.started]
+        if (result.terminated | result.truncated).any() and number % 4 == 0:
+            if early:
+                env.start_ended_episodes()  # env_sim begins them before the reset service's call comes
+            outputs.append(env.reset())
     return outputs
 
 
@@ -251,5 +256,6 @@ def _run(env_id: str, num_envs: int, seed: int, early: bool) -> list[np.ndarray]
 def test_episodes_begun_while_waiting_for_actions_change_no_step(env_id, seed):
     """CartPole restarts early (its restarts and steps draw apart), FrozenLake as before; both alike."""
     early, usual = _run(env_id, 16, seed, early=True), _run(env_id, 16, seed, early=False)
-    assert sum(int(ended.sum()) for ended in usual[3::5]) >= 20  # episodes ended: restarts were exercised
+    assert len(early) == len(usual) > 150 * 5 + 10  # resets came between the steps
+    assert sum(int(output.sum()) for output in usual if output.dtype == bool) >= 20  # and restarts
     assert all(np.array_equal(mine, theirs) for mine, theirs in zip(early, usual))

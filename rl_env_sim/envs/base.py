@@ -9,7 +9,8 @@ is ignored. Time limits are applied here, so every env truncates the same way.
 
 An env whose restarts draw from other generators than its steps (``restarts_apart``) can start the
 next step's new episodes early, with ``start_ended_episodes()``: an env node does so while it waits for
-the actions, off the round trip, and every draw stays the same.
+the actions, off the round trip. Every draw stays the same: the next step returns those episodes, and
+a ``reset()`` without a seed first puts ``np_random`` back where the early restarts found it.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ class BatchEnv:
     action_high: np.ndarray | None = None
     """The box of continuous actions (one bound per action column), or None for discrete actions."""
     restarts_apart = False
-    """Whether ``_reset_rows`` draws from nothing ``_transition`` draws from, so restarts may come early."""
+    """Whether ``_reset_rows`` draws from nothing ``_transition`` draws from (and restarts only the rows it is
+    given), so restarts may come early."""
 
     def __init__(
         self, *, num_envs: int, observation_size: int, num_actions: int | None,
@@ -62,6 +64,8 @@ class BatchEnv:
         self._ended = np.zeros(num_envs, dtype=bool)
         self._restarted = np.zeros(num_envs, dtype=bool)
         """envs whose new episode ``start_ended_episodes`` already began, for the next step to return"""
+        self._unrestarted: dict | None = None
+        """``np_random``'s state before those early restarts drew from it"""
 
     def _reset_rows(self, rows: np.ndarray) -> None:
         """Start new episodes in the given envs, drawing from ``self.np_random``."""
@@ -79,6 +83,8 @@ class BatchEnv:
         """Start a new episode in every env; returns observations (N, D)."""
         if seed is not None:
             self.np_random = np.random.default_rng(seed)
+        elif self._restarted.any():  # what the early restarts drew is drawn again here, as if they never were
+            self.np_random.bit_generator.state = self._unrestarted
         self._reset_rows(np.arange(self.num_envs))
         self.episode_step[:] = 0
         self._ended[:] = False
@@ -92,6 +98,8 @@ class BatchEnv:
         """
         waiting = self._ended & ~self._restarted
         if self.restarts_apart and waiting.any():
+            if not self._restarted.any():
+                self._unrestarted = self.np_random.bit_generator.state  # for a reset that comes before the step
             self._reset_rows(np.flatnonzero(waiting))
             self._restarted |= waiting
 

@@ -67,8 +67,9 @@ def gym_model(env: gym.Env) -> TabularModel | None:
 class GymLoopEnv(BatchEnv):
     """N Gymnasium instances for envs without a tabular model.
 
-    A restart draws its seed from ``np_random`` and the instance's own generator; a step only from the
-    instance's, and an ended instance is not stepped: restarts may come early (``restarts_apart``).
+    A restart draws a seed from ``np_random`` and reseeds the instance with it; a step draws from nothing
+    (CartPole's dynamics are deterministic; any randomness of an env's step is its instance's own), and an
+    ended instance is not stepped: restarts may come early (``restarts_apart``).
     """
 
     restarts_apart = True
