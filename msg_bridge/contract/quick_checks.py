@@ -1,10 +1,11 @@
 """The quick yes for the messages of the lockstep loop, before the validators' passes.
 
 Why a module of its own: the learner, env_sim and the Gymnasium client check every step and action
-message, and a message is nearly always all good. So each check here is a handful of whole-array
-reductions (per-column minimum, maximum and integrality against per-column bounds built once per
-layout) that says yes to such a message. A no proves nothing: the caller then runs the per-kind passes
-of ``validators``, which are the definition of a good row and the only place that names a fault.
+message, and a message is nearly always all good. So each check here is a handful of elementwise
+comparisons of the whole rows with per-column bounds (and floors, where a column holds integers),
+the bounds built once per layout, that says yes to such a message. A no proves nothing: the caller
+then runs the per-kind passes of ``validators``, which are the definition of a good row and the only
+place that names a fault.
 """
 
 from __future__ import annotations
@@ -35,11 +36,12 @@ _BOUNDS: dict[tuple, tuple[np.ndarray, ...]] = {}
 
 
 def _cached(key: tuple, build) -> tuple[np.ndarray, ...]:
-    if key not in _BOUNDS:
+    bounds = _BOUNDS.get(key)
+    if bounds is None:
         if len(_BOUNDS) >= 64:  # a node hears few layouts; never let them pile up
             _BOUNDS.clear()
-        _BOUNDS[key] = build()
-    return _BOUNDS[key]
+        bounds = _BOUNDS[key] = build()
+    return bounds
 
 
 def steps_clean(rows: np.ndarray, action_size: int, info: EnvInfo | None, envs: EnvRanges | None) -> bool:
@@ -90,8 +92,8 @@ def actions_clean(rows: np.ndarray, info: EnvInfo | None) -> bool:
     elementwise over the whole rows (cheaper than per-column minima at every size of the loop). The
     propensity and exploration columns may also be NaN (unknown) in any row.
     """
-    if info is None or not len(rows):
-        return False
+    if info is None or not len(rows) or rows.shape[1] <= len(ACTION_COLUMNS) + len(ACTION_TRAILING):
+        return False  # no action column: the codec's layout check refuses it
     lowest, highest, real, unknown = _cached(
         ('action', info.num_actions, tuple(info.action_low or ()), tuple(info.action_high or ()), rows.shape[1]),
         lambda: _action_bounds(info, rows.shape[1]))
