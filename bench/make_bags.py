@@ -90,9 +90,8 @@ def record(spec: BagSpec, out: Path, domain: int, work: Path) -> Path:
     # Recorded into a staging folder and moved into place only once every step is in: a recording cut short
     # (a timeout, a learner that died) also closes its bag cleanly, and must never pass for the whole one.
     target, staged = out / spec.name, out / STAGING / spec.name
-    for path in (target, staged):
-        if path.exists():
-            shutil.rmtree(path)
+    if staged.exists():
+        shutil.rmtree(staged)
     staged.parent.mkdir(parents=True, exist_ok=True)
     recorder = NodeProcess.node('recorder', {'output': str(staged)}, env, work)
     nodes = [recorder, NodeProcess.node('env_sim', {'env': spec.env, 'num_envs': spec.num_envs, 'seed': 2}, env,
@@ -103,7 +102,7 @@ def record(spec: BagSpec, out: Path, domain: int, work: Path) -> Path:
         learner = NodeProcess.node('learner', learner_parameters, env, work)
         nodes.append(learner)
         wait_until(lambda: learner_steps(learner) >= spec.steps or learner.process.poll() is not None, 600,
-                   f'{spec.steps} steps of {spec.name}')
+                   f'{spec.steps} steps of {spec.name} (the cut recording stays in {staged})')
         steps = learner_steps(learner)
         learner.stop()
         recorder.stop()
@@ -114,7 +113,10 @@ def record(spec: BagSpec, out: Path, domain: int, work: Path) -> Path:
         raise RuntimeError(f'{spec.name}: the learner stopped after {steps} of {spec.steps} steps; the cut recording '
                            f'stays in {staged}:\n{learner.output()[-2000:]}')
     if 'dropped step rows' not in recorder.output():
-        raise RuntimeError(f'recorder of {spec.name} did not close cleanly:\n{recorder.output()[-2000:]}')
+        raise RuntimeError(f'recorder of {spec.name} did not close cleanly (its bag stays in {staged}):\n'
+                           f'{recorder.output()[-2000:]}')
+    if target.exists():  # the bag this one replaces goes only now, with the new one whole
+        shutil.rmtree(target)
     staged.rename(target)
     if not any(staged.parent.iterdir()):
         staged.parent.rmdir()
