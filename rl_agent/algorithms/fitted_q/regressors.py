@@ -102,6 +102,24 @@ def _threads(n_jobs: int) -> int:
     return (os.cpu_count() or 1) if n_jobs == -1 else n_jobs
 
 
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def _tree_pool(threads: int) -> ThreadPoolExecutor | None:
+    """The process's one pool of ``threads`` threads for trees (none for one thread: the work runs inline).
+
+    Started once and shared by every fit and prediction of every run, so a long-lived process (the fitted_q
+    command, a test session) keeps at most one such pool per thread count, whatever Q functions it keeps;
+    a forked child, where the parent's threads do not run, gets its own.
+    """
+    if threads <= 1:
+        return None
+    key = (os.getpid(), threads)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(threads, 'fitted_q_trees')
+    return _POOLS[key]
+
+
 class PerAction:
     """Each action's rows of the fixed inputs, cut out once in the dtype its trees read, not every iteration."""
 
@@ -145,9 +163,7 @@ class ExtraTreesRegressor:
 
         self.tree_class = Tree  # imported here, so no iteration's time counts the import
         self.config, self.threads = config, _threads(config.n_jobs)
-        # One pool for every fit and prediction of the run (threads started once, not twice an iteration);
-        # with one thread, none: the trees are built inline.
-        self.pool = ThreadPoolExecutor(self.threads, 'extra_trees') if self.threads > 1 else None
+        self.pool = _tree_pool(self.threads)  # threads started once, not twice an iteration
         self.data = PerAction(observation, action, num_actions, np.float32)
         self.seeds = [np.random.RandomState(config.seed + a).randint(MAX_INT, size=config.trees)
                       for a in range(num_actions)]
@@ -184,20 +200,20 @@ class HistBoostingRegressor:
 
         self.model_class, self.config, self.threads = Boosting, config, _threads(config.n_jobs)
         self.data = PerAction(observation, action, num_actions, np.float64)
-        # Its OpenMP loops pay a start-up per tree node, which on fewer rows than this costs more than they
-        # share (ten times the one-thread time on 2.4k rows of a loaded 2-core machine); the fit is the same.
-        self.many_rows = min(len(rows) for rows in self.data.rows) >= OPENMP_ROWS
+        self.fewest_rows = min(len(rows) for rows in self.data.rows)  # of an action: what its fit's threads share
         # Found once: threadpoolctl's threadpool_limits looks the libraries up again at every call (~2 ms; the
         # models' own fits on side-by-side threads gain nothing on a few thousand rows, their Python holds the GIL).
         self.controller = ThreadpoolController()
 
     def _openmp(self, rows: int):
-        """OpenMP's thread count for work on ``rows`` rows."""
+        """OpenMP's thread count for work on ``rows`` rows: its loops pay a start-up per tree node, which on
+        fewer than ``OPENMP_ROWS`` costs more than they share (ten times the one-thread time on 2.4k rows of
+        a loaded 2-core machine); the fit is the same."""
         return self.controller.limit(limits=self.threads if rows >= OPENMP_ROWS else 1, user_api='openmp')
 
     def fit(self, target: np.ndarray) -> BoostedQ:
         models = []
-        with self._openmp(OPENMP_ROWS if self.many_rows else 0):
+        with self._openmp(self.fewest_rows):
             for a, (rows, inputs) in enumerate(zip(self.data.rows, self.data.inputs)):
                 model = self.model_class(max_iter=self.config.boosting_rounds, learning_rate=self.config.learning_rate,
                                          max_leaf_nodes=self.config.leaves, early_stopping=False,
