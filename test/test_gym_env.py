@@ -91,6 +91,10 @@ def test_gym_vector_env_over_env_sim_steps_cartpole_exactly_as_gymnasium_does(la
                 assert np.array_equal(mine, theirs), (name, mine, theirs)
             ended += int(got[2].sum() + got[3].sum())
         assert ended >= 20  # episodes of random CartPole last about 20 steps: autoreset was exercised
+        for row in actions[:40]:  # a reset without a seed, next to an episode's end: the stream goes on as before
+            if (reference.step(row)[2] | env.step(row)[2]).any():
+                break
+        assert np.array_equal(env.reset()[0], reference.reset())
     finally:
         env.close()
 
