@@ -10,7 +10,9 @@ a message whose bytes are that layout followed by N rows is read straight from t
 message (another layout, an older peer's, fewer rows, a broken layout) is deserialized and read by
 the codec as before. Either way the rows go through the codec's checks (``accept_step_rows``,
 ``accept_action_rows``), so nothing is checked less; a message that is not even a Float64MultiArray
-is an InvalidMessage of kind ``layout``.
+is an InvalidMessage of kind ``layout``. A learner hears every env node on the step topic (scale-out), so
+``Wires`` keeps the wires of each node's layout: a step message finds its wire by its size, an answer by
+its rows' shape (its bytes are those of ``encode_action``, so any answer of a known shape takes the wire).
 """
 
 from __future__ import annotations
@@ -21,7 +23,14 @@ import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray
 
-from msg_bridge.codec import accept_action_rows, accept_actions, accept_step_rows, accept_steps, rows_message
+from msg_bridge.codec import (
+    accept_action_rows,
+    accept_actions,
+    accept_step_rows,
+    accept_steps,
+    action_rows,
+    rows_message,
+)
 from msg_bridge.contract import (
     ACTION_COLUMNS,
     ACTION_TRAILING,
@@ -36,7 +45,7 @@ from msg_bridge.contract import (
 )
 from msg_bridge.errors import InvalidMessage
 
-__all__ = ['Wire', 'step_wire', 'action_wire', 'accept_step_bytes', 'accept_action_bytes']
+__all__ = ['Wire', 'Wires', 'step_wire', 'action_wire', 'accept_step_bytes', 'accept_action_bytes']
 
 
 class Wire:
@@ -102,6 +111,34 @@ def action_wire(info: EnvInfo) -> Wire:
                 len(ACTION_COLUMNS) + info.action_size + len(ACTION_TRAILING), (info.action_size,))
 
 
+class Wires:
+    """The step and action wires of the env nodes one learner answers: one pair per layout, shared by the
+    nodes of the same ``num_envs`` (the sizes are the problem's, the same for all of them)."""
+
+    def __init__(self) -> None:
+        self.steps: dict[int, Wire] = {}  # by the size of a step message
+        self.actions: dict[tuple[int, int], Wire] = {}  # by the shape of the rows of an answer
+
+    def add(self, info: EnvInfo) -> None:
+        """Take an env node's description (an env of the problem the learner learns)."""
+        wire = step_wire(info)
+        self.steps.setdefault(wire.size, wire)
+        wire = action_wire(info)
+        self.actions.setdefault(wire.shape, wire)
+
+    def step(self, serialized: bytes) -> Wire | None:
+        """The wire a step message may be of (``Wire.rows`` still checks its layout), None for no known size."""
+        return self.steps.get(len(serialized))
+
+    def answer(self, batch: ActionBatch) -> bytes | Float64MultiArray:
+        """The action message of ``batch``: the wire's bytes when its shape is known, else ``encode_action``'s."""
+        rows = action_rows(batch)
+        wire = self.actions.get(rows.shape)
+        if wire is None:  # what encode_action builds, from the rows at hand
+            return rows_message(rows, action_columns_label(rows.shape[1] - len(ACTION_COLUMNS) - len(ACTION_TRAILING)))
+        return wire.encode(rows)
+
+
 def _message(serialized: bytes, what: str) -> Float64MultiArray:
     try:
         return deserialize_message(serialized, Float64MultiArray)
@@ -110,10 +147,11 @@ def _message(serialized: bytes, what: str) -> Float64MultiArray:
                              kind='layout') from None
 
 
-def accept_step_bytes(serialized: bytes, wire: Wire, info: EnvInfo | None = None, envs: EnvRanges | None = None,
+def accept_step_bytes(serialized: bytes, wire: Wire | None, info: EnvInfo | None = None, envs: EnvRanges | None = None,
                       ) -> tuple[StepBatch, RowFaults]:
-    """``accept_steps`` of a serialized step message, read from its bytes when it has ``wire``'s layout."""
-    rows = wire.rows(serialized)
+    """``accept_steps`` of a serialized step message, read from its bytes when it has ``wire``'s layout (None:
+    no wire, the codec reads it)."""
+    rows = None if wire is None else wire.rows(serialized)
     if rows is None:
         return accept_steps(_message(serialized, 'step message'), info, envs)
     return accept_step_rows(rows, *wire.sizes, info, envs)

@@ -20,6 +20,9 @@ the replayed share of the updates does not depend on the machine's load. Each ac
 propensity the behaviour policy gave it (NaN from an agent that does not say), and the learner describes
 itself once, latched, on ``rl/learner_info`` (algorithm, config, seed, code version:
 ``msg_bridge.provenance``), which the recorder keeps in the bag.
+
+Steps arrive and actions leave as bytes (``msg_bridge.wire``), as env_sim sends and reads them: a step message
+of an env node's layout is read from its buffer, any other through the codec, with the same checks either way.
 """
 
 from __future__ import annotations
@@ -29,12 +32,12 @@ import json
 from collections import OrderedDict
 from dataclasses import dataclass
 
-import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, String
 
-from msg_bridge.codec import accept_steps, decode_env_info, decode_ground_truth, encode_action, encode_metrics
+from msg_bridge.codec import decode_env_info, decode_ground_truth, encode_metrics
 from msg_bridge.config import option, validate
 from msg_bridge.contract import RowFaults
 from msg_bridge.drops import DropCounter
@@ -56,6 +59,7 @@ from msg_bridge.topics import (
     stream_qos,
 )
 from msg_bridge.transitions import Transitions
+from msg_bridge.wire import Wires, accept_step_bytes
 from rl_agent.algorithms import ALGORITHMS, ReplayLearner, algorithm_entry
 from rl_agent.learner_session import LearnerSession, SessionPlan
 from rl_agent.metrics import MetricsLog
@@ -116,14 +120,15 @@ class LearnerNode(Node):
         plan = SessionPlan(config.algorithm, config.mode == 'train', config.policy_path, config.max_steps,
                            config.checkpoint_every, config.resume, config.log_every)
         self.session = LearnerSession(plan, algorithm_config, logger.info, logger.error)
-        self.early_step: Float64MultiArray | None = None
+        self.early_step: bytes | None = None
         self.failure: Exception | None = None
-        self.held: OrderedDict[float, tuple[Float64MultiArray, RowFaults]] = OrderedDict()  # by first env index
+        self.held: OrderedDict[float, tuple[bytes, RowFaults]] = OrderedDict()  # by first env index
+        self.wires = Wires()
         self.drops = DropCounter(logger.warning, self.resolve_topic_name)
         depth = config.qos_depth
         self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
         self.create_subscription(String, ENV_INFO_TOPIC, self.on_env_info, latched_qos(ENV_INFO_HEARD))
-        self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth))
+        self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth), raw=True)
         self.create_subscription(Float64MultiArray, GROUND_TRUTH_TOPIC, self.on_ground_truth, stream_qos(depth))
         # steady, like the session's own clock: with use_sim_time a stalled sim must not hold back a retry
         self.create_timer(RETRY_PERIOD, self.session.tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -159,6 +164,8 @@ class LearnerNode(Node):
         known_ranges = len(self.session.envs.ranges)
         try:
             self.session.add_env(info)
+            if info.same_problem(self.session.info):
+                self.wires.add(info)
         except InvalidMessage as error:  # one env node too many
             self.drops.drop(ENV_INFO_TOPIC, error.kind, f'dropped an env description: {error}')
             return
@@ -177,23 +184,24 @@ class LearnerNode(Node):
         if len(self.session.envs.ranges) > known_ranges:
             self.answer_held()
 
-    def on_step(self, msg: Float64MultiArray) -> None:
+    def on_step(self, serialized: bytes) -> None:
         session = self.session
         if session.info is None:
             if self.early_step is not None:  # only the newest is kept: the one before it is a loss, counted
                 self.drops.drop(STEP_TOPIC, EARLY, 'dropped a step message heard before env_info (the newest is kept)')
-            self.early_step = msg  # answered as soon as the env description arrives
+            self.early_step = serialized  # answered as soon as the env description arrives
             return
         if self.replay is not None and not self.replay.connected and session.first_step is None:
             # env_sim sends the step again; learning starts with the replay node in place, and
             # goes on (from real steps only) if that node dies later.
             return
-        parsed = self.drops.decode(STEP_TOPIC, 'dropped a step message', accept_steps, msg, session.info, session.envs)
+        parsed = self.drops.decode(STEP_TOPIC, 'dropped a step message', accept_step_bytes, serialized,
+                                   self.wires.step(serialized), session.info, session.envs)
         if parsed is None:
             return
         batch, faults = parsed
         if not len(batch) and set(faults.counts) == {OUT_OF_RANGE}:
-            self.hold(msg, faults)
+            self.hold(serialized, faults)
             return
         self.drops.faults(STEP_TOPIC, faults, 'dropped step rows')
         try:
@@ -204,10 +212,10 @@ class LearnerNode(Node):
         if actions is None:
             return
         if self.pacer is None:
-            self.action_publisher.publish(encode_action(actions))
+            self.action_publisher.publish(self.wires.answer(actions))
         else:
             requests = self.replay.request(self.config.replay_updates) if session.training else []
-            self.pacer.send(encode_action(actions), requests)
+            self.pacer.send(self.wires.answer(actions), requests)
         for row in self.metrics.rows(session, self.drops.total()):
             self.metrics_publisher.publish(encode_metrics(row))  # one episode a message: data[2] plots each
 
@@ -215,26 +223,26 @@ class LearnerNode(Node):
         self.session.learn_replayed(transitions)
         self.pacer.release()
 
-    def hold(self, msg: Float64MultiArray, faults: RowFaults) -> None:
+    def hold(self, serialized: bytes, faults: RowFaults) -> None:
         """Keep the newest step of an env node not heard of yet: its description may be a heartbeat behind.
 
         It is answered as soon as that description arrives, instead of a resend period later; what is
         still held when more env nodes than ``MAX_HELD`` wait, or at the end, counts as out of range.
         """
-        first_env = float(np.frombuffer(msg.data, dtype=np.float64, count=1)[0])
+        first_env = float(deserialize_message(serialized, Float64MultiArray).data[0])  # rows there were, all refused
         replaced = self.held.pop(first_env, None)
         if replaced is None and not self.held:
             self.get_logger().info(f'holding the newest step of env {first_env:.0f} (outside {self.session.envs}) '
                                    'until its env_info arrives')
-        self.held[first_env] = (msg, faults)
+        self.held[first_env] = (serialized, faults)
         if replaced is not None or len(self.held) > MAX_HELD:
             _, dropped = replaced or self.held.popitem(last=False)[1]
             self.drops.faults(STEP_TOPIC, dropped, 'dropped step rows')
 
     def answer_held(self) -> None:
         held, self.held = self.held, OrderedDict()
-        for msg, _ in held.values():
-            self.on_step(msg)
+        for serialized, _ in held.values():
+            self.on_step(serialized)
 
     def on_ground_truth(self, msg: Float64MultiArray) -> None:
         if self.session.info is None:

@@ -113,14 +113,14 @@ class ReplayPacer:
     :param wait: the longest an action is held, in seconds; 0 sends every action at once.
     """
 
-    def __init__(self, client: ReplayClient, publish: Callable[[Float64MultiArray], None], wait: float) -> None:
+    def __init__(self, client: ReplayClient, publish: Callable[[Float64MultiArray | bytes], None], wait: float) -> None:
         self.client = client
         self.publish = publish
         self.wait = wait
-        self.held: list[tuple[Float64MultiArray, list[int], float]] = []
+        self.held: list[tuple[Float64MultiArray | bytes, list[int], float]] = []
         self.late = 0
 
-    def send(self, action: Float64MultiArray, requests: list[int]) -> None:
+    def send(self, action: Float64MultiArray | bytes, requests: list[int]) -> None:
         """Send ``action`` once ``requests`` are answered (or at once: nothing asked, no wait, no replay node)."""
         if not requests or self.wait <= 0 or not self.client.connected:
             self.publish(action)

@@ -6,11 +6,13 @@ import time
 
 import numpy as np
 from rclpy.duration import Duration
+from rclpy.serialization import deserialize_message, serialize_message
 from root_topics import ACTION_TOPIC, ENV_INFO_TOPIC, STEP_TOPIC
 from std_msgs.msg import Float64MultiArray, String
 
-from msg_bridge.codec import EnvInfo, StepBatch, decode_action, encode_env_info, encode_step
+from msg_bridge.codec import EnvInfo, StepBatch, accept_actions, decode_action, encode_env_info, encode_step
 from msg_bridge.topics import latched_qos, stream_qos
+from msg_bridge.wire import action_wire
 from rl_agent.policy_file import save_arrays
 
 
@@ -120,3 +122,49 @@ def test_learner_counts_the_steps_it_drops_before_env_info(launch, probe):
     assert '2 messages before env_info on /rl/step' in summary
     assert ' 0 steps missing' in summary and 'missing_steps=0' in summary  # the first rows seen set the start
     assert len(answers) == 1
+
+
+def test_learner_answers_over_the_wire_and_reads_other_layouts_and_broken_bytes_by_the_codec(launch, probe):
+    """The answer to an env node's whole batch is in the action wire's layout; a step of fewer rows goes
+    through the codec and is answered in the codec's; bytes that are no step message are dropped and
+    counted by kind, warned once. Ground truth: ``rclpy.serialization`` of the codec's messages."""
+    learner = launch('learner')
+    info = EnvInfo(env='hallway', num_envs=2, observation_size=1, num_actions=2, num_states=11)
+    latched = probe.node.create_publisher(String, ENV_INFO_TOPIC, latched_qos())
+    latched.publish(encode_env_info(info))
+    steps = probe.node.create_publisher(Float64MultiArray, STEP_TOPIC, stream_qos())
+    answers: list[bytes] = []
+    probe.node.create_subscription(Float64MultiArray, ACTION_TOPIC, answers.append, stream_qos(), raw=True)
+    probe.spin_until(lambda: steps.get_subscription_count() > 0, 20, 'the learner to subscribe')
+    learner.wait_for('on hallway x2', timeout=20)
+    whole = serialize_message(first_steps(2, 7))
+    sent_at = [-1.0]
+
+    def answered_or_sent_again() -> bool:  # the learner's action writer may match this probe late
+        if not answers and time.monotonic() - sent_at[0] > 1.0:
+            steps.publish(whole)
+            sent_at[0] = time.monotonic()
+        return bool(answers)
+
+    probe.spin_until(answered_or_sent_again, 30, 'the answer to the whole batch')
+    fast = action_wire(info).rows(answers[0])
+    assert fast is not None, answers[0]
+    expected = accept_actions(deserialize_message(answers[0], Float64MultiArray), info)[0]
+    assert np.array_equal(fast[:, 0], [0, 1]) and expected.episode.tolist() == [7, 7]
+    one_row = first_steps(2, 8)
+    one_row.data = one_row.data[len(one_row.data) // 2:]  # env 1 only
+    one_row.layout.dim[0].size, one_row.layout.dim[0].stride = 1, len(one_row.data)
+    count = len(answers)
+    truncated, relabelled = whole[:-8], whole.replace(b'obs[1]', b'obz[1]')  # the second of the wire's size
+    for message in (truncated, relabelled, serialize_message(one_row)):  # in order, on a reliable writer
+        steps.publish(message)
+    probe.spin_until(lambda: any(action_wire(info).rows(raw) is None for raw in answers[count:]), 10,
+                     'the answer to one row')
+    other = next(raw for raw in answers[count:] if action_wire(info).rows(raw) is None)
+    answer = accept_actions(deserialize_message(other, Float64MultiArray), info)[0]
+    assert answer.env_index.tolist() == [1] and answer.episode.tolist() == [8]
+    learner.interrupt(timeout=5)
+    log = learner.output()
+    assert log.count('dropped a step message: step message: not a Float64MultiArray') == 1, log
+    assert log.count('(counting from now on)') == 1 and '2 layout on /rl/step' in log, log
+    assert 'Traceback' not in log

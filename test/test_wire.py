@@ -14,7 +14,7 @@ from rclpy.serialization import serialize_message
 from msg_bridge.codec import ActionBatch, StepBatch, accept_actions, accept_steps, encode_action, encode_step
 from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import InvalidMessage
-from msg_bridge.wire import accept_action_bytes, accept_step_bytes, action_wire, step_wire
+from msg_bridge.wire import Wires, accept_action_bytes, accept_step_bytes, action_wire, step_wire
 
 FIELDS = ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated', 'action', 'observation')
 
@@ -113,3 +113,24 @@ def test_the_wire_refuses_rows_of_another_shape():
     width = wire.shape[1]  # the step columns, action[1] and obs[4]
     with pytest.raises(ValueError, match=rf'rows of shape \(2, {width}\) on a wire of \(3, {width}\)'):
         wire.encode(np.zeros((2, width)))
+
+
+def test_the_wires_of_several_env_nodes_find_a_step_by_its_size_and_an_answer_by_its_shape():
+    """Two env nodes of 3 and 64 envs of one problem: each one's messages take its wire, any other the codec."""
+    small, large = infos()[1], infos()[2]
+    wires = Wires()
+    for info in (small, large, small):
+        wires.add(info)
+    for info in (small, large):
+        step = a_step(info, 0)
+        serialized = serialize_message(encode_step(step))
+        assert wires.step(serialized) is not None and wires.step(serialized).rows(serialized) is not None
+        answer = wires.answer(an_action(info, step))
+        expected = serialize_message(encode_action(an_action(info, step)))
+        assert isinstance(answer, bytes) and len(answer) == len(expected)
+        assert all(answer[start:end] == expected[start:end] for start, end in action_wire(info).pieces)
+    fewer = an_action(small, a_step(small, 1)).select(np.array([True, False, True]))
+    assert wires.step(serialize_message(encode_step(a_step(infos()[0], 0)))) is None  # 1 env: no node of it
+    answer = wires.answer(fewer)
+    assert not isinstance(answer, bytes) and same_batch(accept_actions(answer, small)[0],
+                                                        accept_actions(encode_action(fewer), small)[0])
