@@ -7,7 +7,9 @@ statistics that keep state per env stores them in arrays with
 one row per slot, and ``EnvSlots`` gives each env index it meets the next
 free slot: memory grows with the envs actually seen, never with the value
 of an index, and the same env finds the same row in ``act`` and ``update``
-whatever the row order of a batch.
+whatever the row order of a batch. An env node sends the same env indices in every message, so the
+slots (and which rows share an env) of the last few index arrays are kept: a step of one env then costs
+a dictionary look-up instead of a search, which matters on the learner's every message.
 No ROS import here.
 """
 
@@ -16,6 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ['EnvSlots', 'grow_rows', 'occurrence']
+
+REMEMBERED = 64
+"""Index arrays whose slots are kept (a learner hears a few env nodes; more than this only costs searches)."""
+_UNRANKED = object()
 
 
 class EnvSlots:
@@ -26,6 +32,7 @@ class EnvSlots:
         self.env_index = np.empty(0, dtype=np.int64)
         self._sorted = np.empty(0, dtype=np.int64)
         self._slot_of_sorted = np.empty(0, dtype=np.int64)
+        self._remembered: dict[tuple[str, bytes], list] = {}  # index array -> [slots (read-only), rank]
         if env_index is not None:
             self._assign(np.asarray(env_index).astype(np.int64))
 
@@ -42,7 +49,30 @@ class EnvSlots:
         :param env_index: env index of each row; None means rows are envs ``0 .. rows - 1``.
         :param rows: number of rows when ``env_index`` is None.
         """
-        keys = np.arange(rows, dtype=np.int64) if env_index is None else np.asarray(env_index).astype(np.int64)
+        return self._remember(env_index, rows)[0]
+
+    def ranked(self, env_index: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """``lookup`` and the ``occurrence`` of its slots, None when every row is of another env."""
+        entry = self._remember(env_index, 0)
+        if entry[1] is _UNRANKED:
+            rank = occurrence(entry[0])
+            entry[1] = rank if rank.any() else None
+        return entry[0], entry[1]
+
+    def _remember(self, env_index: np.ndarray | None, rows: int) -> list:
+        """The slots of these indices (a slot, once given, never changes, so kept answers stay true)."""
+        keys = np.arange(rows, dtype=np.int64) if env_index is None else np.asarray(env_index)
+        name = (keys.dtype.str, keys.tobytes())
+        entry = self._remembered.get(name)
+        if entry is None:
+            if len(self._remembered) >= REMEMBERED:
+                self._remembered.clear()
+            slots = self._search(keys.astype(np.int64))
+            slots.flags.writeable = False
+            entry = self._remembered[name] = [slots, _UNRANKED]
+        return entry
+
+    def _search(self, keys: np.ndarray) -> np.ndarray:
         position, found = self._find(keys)
         if not found.all():
             self._assign(np.concatenate([self.env_index, np.unique(keys[~found])]))

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from msg_bridge.contract import ENV_INDEX, EPISODE, STEP, TERMINATED, TRUNCATED
-from msg_bridge.env_slots import EnvSlots, grow_rows, occurrence
+from msg_bridge.env_slots import EnvSlots, grow_rows
 
 __all__ = ['StepGaps']
 
@@ -74,10 +74,13 @@ class StepGaps:
             rows = rows[known]
         if not len(rows):
             return 0
-        slot = self.slots.lookup(rows[:, ENV_INDEX])
+        slot, rank = self.slots.ranked(rows[:, ENV_INDEX])
         self.last = grow_rows(self.last, len(self.slots))
         self.seen = grow_rows(self.seen, len(self.slots), False)
-        rank = occurrence(slot)
+        if rank is None:  # one row per env, the usual message
+            found = self._add_once(rows, slot)
+            self.missing += found
+            return found
         found = 0
         for turn in range(int(rank.max()) + 1):  # several rows of one env: one at a time, in order
             chosen = rank == turn

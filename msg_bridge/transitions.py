@@ -27,7 +27,7 @@ from msg_bridge.contract import (
     TERMINATED,
     TRUNCATED,
 )
-from msg_bridge.env_slots import EnvSlots, grow_rows, occurrence
+from msg_bridge.env_slots import EnvSlots, grow_rows
 from msg_bridge.step_gaps import StepGaps
 
 __all__ = ['Transitions', 'pair_rows', 'answered_propensity', 'TransitionBuilder']
@@ -176,10 +176,9 @@ class TransitionBuilder:
         if not len(rows):
             return pair_rows(rows, self.action_size), np.zeros(0, dtype=bool)
         self.gaps.add(rows)
-        slot = self.slots.lookup(rows[:, ENV_INDEX].astype(np.int64))
+        slot, rank = self.slots.ranked(rows[:, ENV_INDEX])
         self._grow(len(self.slots), rows.shape[1])
-        rank = occurrence(slot)
-        if not rank.any():
+        if rank is None:
             return self._add_once(rows, slot)
         new = np.zeros(len(rows), dtype=bool)
         parts = []

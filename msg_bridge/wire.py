@@ -34,6 +34,9 @@ from msg_bridge.codec import (
 from msg_bridge.contract import (
     ACTION_COLUMNS,
     ACTION_TRAILING,
+    METRICS_COLUMNS,
+    METRICS_ROW_LABEL,
+    ROW_LABEL,
     STEP_COLUMNS,
     ActionBatch,
     EnvInfo,
@@ -41,22 +44,25 @@ from msg_bridge.contract import (
     RowFaults,
     StepBatch,
     action_columns_label,
+    metrics_columns_label,
     step_columns_label,
 )
 from msg_bridge.errors import InvalidMessage
 
-__all__ = ['Wire', 'Wires', 'step_wire', 'action_wire', 'accept_step_bytes', 'accept_action_bytes']
+__all__ = ['Wire', 'Wires', 'step_wire', 'action_wire', 'metrics_wire', 'accept_step_bytes', 'accept_action_bytes']
 
 
 class Wire:
     """The serialized form of the messages of one layout: ``count`` rows under one column label.
 
     :param sizes: the label's vector sizes, as the codec reads them (``(action_size, obs_size)`` for steps).
+    :param row_label: the label of the rows' dimension (``env`` but for the metrics).
     """
 
-    def __init__(self, count: int, columns_label: str, width: int, sizes: tuple[int, ...]) -> None:
+    def __init__(self, count: int, columns_label: str, width: int, sizes: tuple[int, ...],
+                 row_label: str = ROW_LABEL) -> None:
         self.shape, self.sizes = (count, width), sizes
-        template = rows_message(np.zeros(self.shape), columns_label)
+        template = rows_message(np.zeros(self.shape), columns_label, row_label)
         serialized = serialize_message(template)
         data_at = len(serialized) - 8 * count * width
         self.pieces = _layout_pieces(template)  # the layout's bytes, less the alignment padding CDR leaves unset
@@ -109,6 +115,11 @@ def action_wire(info: EnvInfo) -> Wire:
     """The action messages answering every env of such a node at once, in the current layout."""
     return Wire(info.num_envs, action_columns_label(info.action_size),
                 len(ACTION_COLUMNS) + info.action_size + len(ACTION_TRAILING), (info.action_size,))
+
+
+def metrics_wire() -> Wire:
+    """The ``rl/metrics`` messages of one row (one finished episode) each, as the learner sends them."""
+    return Wire(1, metrics_columns_label(), len(METRICS_COLUMNS), (), METRICS_ROW_LABEL)
 
 
 class Wires:

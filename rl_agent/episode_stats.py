@@ -13,6 +13,8 @@ __all__ = ['EpisodeStats', 'FINISHED_COLUMNS']
 
 FINISHED_COLUMNS = ('env_index', 'episode', 'episode_return', 'episode_length')
 """The columns of ``EpisodeStats.finished``."""
+_NONE_FINISHED = np.empty((0, len(FINISHED_COLUMNS)))
+_NONE_FINISHED.flags.writeable = False
 
 
 class EpisodeStats:
@@ -23,23 +25,24 @@ class EpisodeStats:
         self.running = np.zeros(0)  # return so far of each env's current episode, by env slot
         self.length = np.zeros(0)  # moves so far of each env's current episode, by env slot
         self.recent: deque[float] = deque(maxlen=window)
-        self.finished = np.empty((0, len(FINISHED_COLUMNS)))
+        self.finished = _NONE_FINISHED
         """the episodes the last ``add`` finished, one row each, in the order they ended"""
 
     def add(self, transitions: Transitions) -> int:
         """Count the moves and return how many episodes they finished."""
         self.steps += len(transitions)
-        self.finished = np.empty((0, len(FINISHED_COLUMNS)))
+        self.finished = _NONE_FINISHED
         if not len(transitions):
             return 0
-        env = self.slots.lookup(transitions.env_index)
+        env, repeats = self.slots.ranked(transitions.env_index)
         self.running = grow_rows(self.running, len(self.slots))
         self.length = grow_rows(self.length, len(self.slots))
         ended = transitions.terminated | transitions.truncated
-        if np.bincount(env).max() == 1:
+        if repeats is None:
             self.running[env] += transitions.reward
             self.length[env] += 1
-            self._finish(env[ended], transitions.select(ended))
+            if ended.any():
+                self._finish(env[ended], transitions.select(ended))
         else:  # several moves of one env in a batch: take them in order
             for row in range(len(env)):
                 self.running[env[row]] += transitions.reward[row]
@@ -60,7 +63,7 @@ class EpisodeStats:
 
     def take_finished(self) -> np.ndarray:
         """The episodes the last ``add`` finished, once: a second call returns none."""
-        finished, self.finished = self.finished, np.empty((0, len(FINISHED_COLUMNS)))
+        finished, self.finished = self.finished, _NONE_FINISHED
         return finished
 
     def recent_mean(self) -> float:

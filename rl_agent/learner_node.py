@@ -37,7 +37,7 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, String
 
-from msg_bridge.codec import decode_env_info, decode_ground_truth, encode_metrics
+from msg_bridge.codec import decode_env_info, decode_ground_truth
 from msg_bridge.config import option, validate
 from msg_bridge.contract import RowFaults
 from msg_bridge.drops import DropCounter
@@ -59,7 +59,7 @@ from msg_bridge.topics import (
     stream_qos,
 )
 from msg_bridge.transitions import Transitions
-from msg_bridge.wire import Wires, accept_step_bytes
+from msg_bridge.wire import Wires, accept_step_bytes, metrics_wire
 from rl_agent.algorithms import ALGORITHMS, ReplayLearner, algorithm_entry
 from rl_agent.learner_session import LearnerSession, SessionPlan
 from rl_agent.metrics import MetricsLog
@@ -124,6 +124,9 @@ class LearnerNode(Node):
         self.failure: Exception | None = None
         self.held: OrderedDict[float, tuple[bytes, RowFaults]] = OrderedDict()  # by first env index
         self.wires = Wires()
+        self.metrics_wire = metrics_wire()
+        self.finished = False
+        """Read by run_node before every callback: training is done, saved, and the node was asked to exit then."""
         self.drops = DropCounter(logger.warning, self.resolve_topic_name)
         depth = config.qos_depth
         self.action_publisher = self.create_publisher(Float64MultiArray, ACTION_TOPIC, stream_qos(depth))
@@ -131,7 +134,7 @@ class LearnerNode(Node):
         self.create_subscription(Float64MultiArray, STEP_TOPIC, self.on_step, stream_qos(depth), raw=True)
         self.create_subscription(Float64MultiArray, GROUND_TRUTH_TOPIC, self.on_ground_truth, stream_qos(depth))
         # steady, like the session's own clock: with use_sim_time a stalled sim must not hold back a retry
-        self.create_timer(RETRY_PERIOD, self.session.tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.create_timer(RETRY_PERIOD, self.tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.metrics = MetricsLog(config.tensorboard_dir)
         self.metrics_publisher = self.create_publisher(Float64MultiArray, METRICS_TOPIC, stream_qos(depth))
         self.info_publisher = self.create_publisher(String, LEARNER_INFO_TOPIC, latched_qos())
@@ -151,10 +154,13 @@ class LearnerNode(Node):
                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
         logger.info(f'{config.mode}: {config.algorithm}, waiting for {self.resolve_topic_name(ENV_INFO_TOPIC)}')
 
-    @property
-    def finished(self) -> bool:
-        """Read by run_node: training is done, saved, and the node was asked to exit then."""
-        return self.config.exit_when_done and self.session.finished
+    def tick(self) -> None:
+        self.session.tick()
+        self.note_finished()
+
+    def note_finished(self) -> None:
+        """``finished`` as the session stands: done, its policy on disk (only a step or a retry changes that)."""
+        self.finished = self.config.exit_when_done and self.session.finished
 
     def on_env_info(self, msg: String) -> None:
         info = self.drops.decode(ENV_INFO_TOPIC, 'dropped an env description', decode_env_info, msg)
@@ -209,6 +215,7 @@ class LearnerNode(Node):
         except (ConfigError, PolicyFileError) as error:  # a setting the agent could only judge on data
             self.failure = error
             return
+        self.note_finished()
         if actions is None:
             return
         if self.pacer is None:
@@ -216,8 +223,9 @@ class LearnerNode(Node):
         else:
             requests = self.replay.request(self.config.replay_updates) if session.training else []
             self.pacer.send(self.wires.answer(actions), requests)
-        for row in self.metrics.rows(session, self.drops.total()):
-            self.metrics_publisher.publish(encode_metrics(row))  # one episode a message: data[2] plots each
+        if len(session.stats.finished):
+            for row in self.metrics.rows(session, self.drops.total()):  # one episode a message: data[2] plots each
+                self.metrics_publisher.publish(self.metrics_wire.encode(row[None]))
 
     def learn_replayed(self, transitions: Transitions) -> None:
         self.session.learn_replayed(transitions)
