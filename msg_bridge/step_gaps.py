@@ -26,7 +26,9 @@ row that goes back (a restarted env node, or the newest row was bogus) becomes
 the env's newest without a count, so no single row can hide later losses.
 
 Per-env state is keyed by env index through compact slots, so memory follows
-the number of envs seen, never the value of an index. No ROS import here.
+the number of envs seen, never the value of an index. Each env's next (episode, step), when nothing is
+lost, is kept too: the usual message, every row the next step of its env, is known by one comparison
+and counts nothing, and ``in_order`` says so to the transitions pairing. No ROS import here.
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ class StepGaps:
         self.slots = EnvSlots()
         self.last = np.zeros((0, 4), dtype=np.int64)  # episode, step, ended, message of each env's newest row
         self.seen = np.zeros(0, dtype=bool)
+        self.next = np.zeros((0, 2))  # the (episode, step) of each env's next row when none is lost
+        self.in_order = False
+        """whether every row of the last message was the next step of its env (as ``next`` says): nothing lost,
+        repeated or gone back"""
         self.messages = 0
         self.missing = 0
         """steps missing between rows seen (their least for uncertain gaps)"""
@@ -68,16 +74,24 @@ class StepGaps:
 
     def add(self, rows: np.ndarray) -> int:
         """Take the good rows of one message (as ``step_faults`` passed them); return the steps missing before them."""
+        self.in_order = False
+        tracked = True
         if len(self.slots) >= self.max_envs:
             known = np.isin(rows[:, ENV_INDEX].astype(np.int64), self.slots.env_index)
             self.untracked += int(np.count_nonzero(~known))
-            rows = rows[known]
+            rows, tracked = rows[known], bool(known.all())
         if not len(rows):
             return 0
         slot, rank = self.slots.ranked(rows[:, ENV_INDEX])
         self.last = grow_rows(self.last, len(self.slots))
         self.seen = grow_rows(self.seen, len(self.slots), False)
-        if rank is None:  # one row per env, the usual message
+        self.next = grow_rows(self.next, len(self.slots))
+        if rank is None and self.seen[slot].all() and (rows[:, EPISODE:STEP + 1] == self.next[slot]).all():
+            self.in_order = tracked  # the usual message: every row its env's next step, nothing to count
+            self.messages += 1
+            self._keep(rows, slot)
+            return 0
+        if rank is None:  # one row per env
             found = self._add_once(rows, slot)
             self.missing += found
             return found
@@ -104,11 +118,20 @@ class StepGaps:
         if len(open_gaps):
             missing[open_gaps] = self._in_lockstep(exact, least, last[:, _MESSAGE], open_gaps)
         repeat = seen & (episode == last[:, _EPISODE]) & (step == last[:, _STEP])
-        update = slot[~repeat]
-        ended_now = (rows[:, TERMINATED] == 1.0) | (rows[:, TRUNCATED] == 1.0)
-        self.last[update] = np.column_stack([episode, step, ended_now, np.full(len(rows), self.messages)])[~repeat]
-        self.seen[slot] = True
+        self._keep(rows[~repeat], slot[~repeat])  # a repeat was seen: its env's newest row stays
         return int(missing.sum())
+
+    def _keep(self, rows: np.ndarray, slot: np.ndarray) -> None:
+        """Make rows of distinct envs their envs' newest, of the current message, and the next step expected."""
+        ids = rows[:, EPISODE:STEP + 1]
+        ended = (rows[:, TERMINATED] == 1.0) | (rows[:, TRUNCATED] == 1.0)
+        last = self.last
+        last[slot, _EPISODE:_STEP + 1] = ids  # ids are integers below 2**53: exact either way
+        last[slot, _ENDED] = ended
+        last[slot, _MESSAGE] = self.messages
+        self.next[slot, 0] = ids[:, 0] + ended  # after an end, the next episode's step 0
+        self.next[slot, 1] = np.where(ended, 0.0, ids[:, 1] + 1.0)
+        self.seen[slot] = True
 
     def _in_lockstep(self, exact: np.ndarray, least: np.ndarray, message: np.ndarray, gaps: np.ndarray) -> np.ndarray:
         """The length of each open gap: the exact gap of the envs whose previous row came in the same message."""

@@ -157,6 +157,8 @@ class TransitionBuilder:
     row that goes back (an env node restarted, or the newest row was bogus)
     is counted in ``rewound`` and becomes the env's newest. Neither is ever
     ignored, so no single row can stop an env's later steps from being learned.
+    When ``gaps`` found every row of a message its env's next step (``StepGaps.in_order``, the usual
+    message), there is no repeat and nothing went back: each row only links to its env's newest.
     """
 
     def __init__(self, action_size: int = 1) -> None:
@@ -178,6 +180,8 @@ class TransitionBuilder:
         self.gaps.add(rows)
         slot, rank = self.slots.ranked(rows[:, ENV_INDEX])
         self._grow(len(self.slots), rows.shape[1])
+        if rank is None and self.gaps.in_order:
+            return self._add_next(rows, slot)
         if rank is None:
             return self._add_once(rows, slot)
         new = np.zeros(len(rows), dtype=bool)
@@ -193,6 +197,13 @@ class TransitionBuilder:
             self.last = np.zeros((len(self.last), width))
         self.last = grow_rows(self.last, count)
         self.seen = grow_rows(self.seen, count, False)
+
+    def _add_next(self, rows: np.ndarray, slot: np.ndarray) -> tuple[Transitions, np.ndarray]:
+        """Rows of distinct envs, each its env's next step after a row seen: ``_add_once`` less what cannot be."""
+        previous = self.last[slot]
+        linked = (rows[:, EPISODE] == previous[:, EPISODE]) & (rows[:, STEP] == previous[:, STEP] + 1)
+        self.last[slot] = rows
+        return _linked(previous[linked], rows[linked], self.action_size), np.ones(len(rows), dtype=bool)
 
     def _add_once(self, rows: np.ndarray, slot: np.ndarray) -> tuple[Transitions, np.ndarray]:
         """Rows of distinct envs: link each to its env's newest row."""

@@ -53,6 +53,71 @@ def test_builder_several_rows_of_one_env_pair_in_arrival_order():
     assert pairs == [(3, 0.0, 1.0), (3, 1.0, 2.0), (7, 5.0, 6.0)]
 
 
+def a_stream(seed: int, messages: int = 300) -> list[np.ndarray]:
+    """Step messages of a few envs: mostly each env's next step, with losses, ends, restarts, two rows of one env
+    in a message, envs left out, rows in any order and messages sent twice."""
+    rng = np.random.default_rng(seed)
+    envs = int(rng.integers(1, 6))
+    episode, step, ended = 10.0 * np.arange(envs), np.zeros(envs), np.zeros(envs, bool)
+    stream = []
+    for _ in range(messages):
+        rows = []
+        for env in rng.permutation(envs):
+            for _ in range(1 + (rng.random() < 0.05)):
+                event = rng.random()
+                if event < 0.03:
+                    episode[env], step[env], ended[env] = episode[env] - 3, 0, False  # an env node restarted
+                elif ended[env]:
+                    episode[env], step[env], ended[env] = episode[env] + 1, 0, False
+                else:
+                    step[env] += 1
+                    ended[env] = rng.random() < 0.15
+                if event > 0.92:
+                    continue  # lost
+                rows.append(step_row(env, episode[env], step[env], 0.0 if step[env] == 0 else rng.normal(),
+                                     action=np.nan if step[env] == 0 else rng.integers(2),
+                                     observation=rng.integers(11), terminated=ended[env]))
+        if rows:
+            stream += [np.array(rows)] * (1 + (rng.random() < 0.1))
+    return stream
+
+
+def reference_pairs(stream: list[np.ndarray]) -> tuple[list[tuple], int, int]:
+    """The builder's rules one row at a time: (transitions, repeated, rewound)."""
+    newest, pairs, repeated, rewound = {}, [], 0, 0
+    for message in stream:
+        for row in message:
+            env, episode, step = row[0], row[1], row[2]
+            before = newest.get(env)
+            if before is not None and (episode, step) == (before[1], before[2]):
+                repeated += 1
+                continue
+            if before is not None:
+                rewound += not (episode > before[1] or episode == before[1] and step > before[2])
+                if episode == before[1] and step == before[2] + 1:
+                    pairs.append((env, episode, before[-1], row[6], row[3], row[-1], row[4]))
+            newest[env] = row
+    return pairs, repeated, rewound
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_builder_pairs_as_a_row_at_a_time_reference_on_streams_with_losses_repeats_and_restarts(seed):
+    """The batched builder, with its shortcut for messages in order (``StepGaps.in_order``) and without,
+    against the rules applied to one row at a time; six seeds, each taking both paths."""
+    stream = a_stream(seed)
+    builder, pairs, in_order = TransitionBuilder(1), [], []
+    for message in stream:
+        moves, _ = builder.add(message)
+        in_order.append(builder.gaps.in_order)
+        pairs += zip(moves.env_index.tolist(), moves.episode.tolist(), moves.observation[:, 0].tolist(),
+                     moves.action[:, 0].tolist(), moves.reward.tolist(), moves.next_observation[:, 0].tolist(),
+                     moves.terminated.tolist())
+    expected, repeated, rewound = reference_pairs(stream)
+    assert sorted(pairs) == sorted(expected) and len(pairs) > 100
+    assert (builder.repeated, builder.rewound) == (repeated, rewound) and repeated and rewound
+    assert 0 < sum(in_order) < len(in_order)
+
+
 def test_builder_huge_env_indices_allocate_by_envs_seen():
     builder = TransitionBuilder(1)
     big = float(2**52)
