@@ -144,13 +144,13 @@ class QLearning(TabularExplorer):
         next_values = self.q_values[self.states(batch.next_observation)].max(axis=1)
         target = batch.reward + self.config.gamma * np.where(batch.terminated, 0.0, next_values)
         td_error = target - self.q_values[states, actions]
-        total = np.zeros_like(self.q_values)
-        count = np.zeros_like(self.q_values)
-        np.add.at(total, (states, actions), td_error)
-        np.add.at(count, (states, actions), 1.0)
+        # the TD errors summed per (state, action) in row order, as np.add.at sums them, with their counts
+        cell, shape = states * self.q_values.shape[1] + actions, self.q_values.shape
+        total = np.bincount(cell, weights=td_error, minlength=self.q_values.size).reshape(shape)
+        count = np.bincount(cell, minlength=self.q_values.size).reshape(shape)
         visited = count > 0
         self.q_values[visited] += self.config.alpha * total[visited] / count[visited]
-        return {'losses/td_loss': float(np.mean(td_error**2)), 'charts/epsilon': self.epsilon}
+        return {'losses/td_loss': float((td_error**2).sum() / len(td_error)), 'charts/epsilon': self.epsilon}
 
     def state(self) -> dict[str, np.ndarray]:
         return {'q_values': self.q_values}
