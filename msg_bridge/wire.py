@@ -84,8 +84,11 @@ class Wire:
     def rows(self, serialized: bytes) -> np.ndarray | None:
         """The rows of a message of this layout (a copy: aligned and writable, as the codec's), or None for any
         other message."""
-        if len(serialized) != self.size or not all(serialized.startswith(part, at) for at, part in self.match):
+        if len(serialized) != self.size:
             return None
+        if not serialized.startswith(self.prefix) and not all(serialized.startswith(part, at)
+                                                              for at, part in self.match):
+            return None  # neither a wire's own bytes (zero padding) nor another serializer's of this layout
         return np.frombuffer(serialized, dtype=np.float64, offset=len(self.prefix)).reshape(self.shape).copy()
 
 

@@ -41,7 +41,8 @@ class EpisodeStats:
         if repeats is None:
             self.running[env] += transitions.reward
             self.length[env] += 1
-            if ended.any():
+            finished = int(np.count_nonzero(ended))
+            if finished:
                 self._finish(env[ended], transitions.select(ended))
         else:  # several moves of one env in a batch: take them in order
             for row in range(len(env)):
@@ -49,7 +50,7 @@ class EpisodeStats:
                 self.length[env[row]] += 1
                 if ended[row]:
                     self._finish(env[row:row + 1], transitions.select(slice(row, row + 1)))
-        finished = int(ended.sum())
+            finished = int(ended.sum())
         self.episodes += finished
         return finished
 
