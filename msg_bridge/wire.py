@@ -13,6 +13,8 @@ the codec as before. Either way the rows go through the codec's checks (``accept
 is an InvalidMessage of kind ``layout``. A learner hears every env node on the step topic (scale-out), so
 ``Wires`` keeps the wires of each node's layout: a step message finds its wire by its size, an answer by
 its rows' shape (its bytes are those of ``encode_action``, so any answer of a known shape takes the wire).
+A wire is built from a serialized message of its size, so only nodes of at most ``MAX_WIRE_VALUES`` values a
+step message get one: an env description (a hostile one says 2**24 envs) costs the learner no more than that.
 """
 
 from __future__ import annotations
@@ -49,7 +51,13 @@ from msg_bridge.contract import (
 )
 from msg_bridge.errors import InvalidMessage
 
-__all__ = ['Wire', 'Wires', 'step_wire', 'action_wire', 'metrics_wire', 'accept_step_bytes', 'accept_action_bytes']
+__all__ = ['Wire', 'Wires', 'step_wire', 'action_wire', 'metrics_wire', 'accept_step_bytes', 'accept_action_bytes',
+           'MAX_WIRE_VALUES']
+
+MAX_WIRE_VALUES = 1 << 18
+"""Values in a step message (rows times columns) up to which ``Wires`` builds an env node's wires (2 MB, about a
+millisecond to build; 29,000 envs of FrozenLake). A larger node's messages go through the codec, whose time
+is then small beside the copying of its data."""
 
 
 class Wire:
@@ -135,6 +143,8 @@ class Wires:
 
     def add(self, info: EnvInfo) -> None:
         """Take an env node's description (an env of the problem the learner learns)."""
+        if info.num_envs * (len(STEP_COLUMNS) + info.action_size + info.observation_size) > MAX_WIRE_VALUES:
+            return
         wire = step_wire(info)
         self.steps.setdefault(wire.size, wire)
         wire = action_wire(info)

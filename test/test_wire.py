@@ -134,3 +134,14 @@ def test_the_wires_of_several_env_nodes_find_a_step_by_its_size_and_an_answer_by
     answer = wires.answer(fewer)
     assert not isinstance(answer, bytes) and same_batch(accept_actions(answer, small)[0],
                                                         accept_actions(encode_action(fewer), small)[0])
+
+
+def test_an_env_node_too_large_for_a_wire_is_read_and_answered_by_the_codec():
+    """A description of 2**24 envs (what a hostile peer may send) builds nothing: no 1 GB template."""
+    huge = EnvInfo(env='CartPole-v1', num_envs=1 << 24, observation_size=4, action_size=1, num_actions=2)
+    wires = Wires()
+    wires.add(huge)
+    assert not wires.steps and not wires.actions
+    step = a_step(infos()[1], 0)
+    assert wires.step(serialize_message(encode_step(step))) is None
+    assert not isinstance(wires.answer(an_action(infos()[1], step)), bytes)
