@@ -55,8 +55,9 @@ class EnvSlots:
         """``lookup`` and the ``occurrence`` of its slots, None when every row is of another env."""
         entry = self._remember(env_index, 0)
         if entry[1] is _UNRANKED:
-            rank = occurrence(entry[0])
-            entry[1] = rank if rank.any() else None
+            slots = entry[0]
+            distinct = not len(slots) or np.bincount(slots).max() == 1  # a count, cheaper than the sort
+            entry[1] = None if distinct else occurrence(slots)
         return entry[0], entry[1]
 
     def _remember(self, env_index: np.ndarray | None, rows: int) -> list:
