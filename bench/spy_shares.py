@@ -39,7 +39,7 @@ KINDS: dict[str, tuple[str, ...]] = {
     'decode_check': ('accept_step_bytes', 'accept_action_bytes', 'accept_steps', 'accept_actions',
                      'accept_step_rows', 'accept_action_rows', 'Wire.rows', 'DropCounter.decode', 'DropCounter.accept'),
     'act_step': ('LearnerSession._act', 'BatchEnv.step'),
-    'pair_learn': ('TransitionBuilder.add', 'StepGaps.add', 'EpisodeStats.add', 'LearnerSession._account',
+    'pair_learn': ('TransitionBuilder.add', 'StepGaps.add', 'EpisodeStats.add', 'LearnerSession.account',
                    '.update', '.gradient_step', 'EnvSession.offer'),
     'encode': ('Wire.encode', 'Wires.answer', 'action_rows', 'rows_message', 'encode_action', 'encode_step',
                'StepBatch.to_rows'),

@@ -211,21 +211,28 @@ class LearnerNode(Node):
             return
         self.drops.faults(STEP_TOPIC, faults, 'dropped step rows')
         try:
-            actions = session.answer(batch)
+            actions, transitions = session.respond(batch)
         except (ConfigError, PolicyFileError) as error:  # a setting the agent could only judge on data
             self.failure = error
             return
-        self.note_finished()
         if actions is None:
             return
         if self.pacer is None:
             self.action_publisher.publish(self.wires.answer(actions))
+            self.account(transitions)  # counts, checkpoint, max_steps: while the env steps on the answer
         else:
+            self.account(transitions)  # first: the step that reaches max_steps asks for no mini-batch
             requests = self.replay.request(self.config.replay_updates) if session.training else []
             self.pacer.send(self.wires.answer(actions), requests)
         if len(session.stats.finished):
             for row in self.metrics.rows(session, self.drops.total()):  # one episode a message: data[2] plots each
                 self.metrics_publisher.publish(self.metrics_wire.encode(row[None]))
+
+    def account(self, transitions: Transitions | None) -> None:
+        """The session's count of the new transitions of a step answered (None: a step sent again, none)."""
+        if transitions is not None:
+            self.session.account(transitions)
+            self.note_finished()
 
     def learn_replayed(self, transitions: Transitions) -> None:
         self.session.learn_replayed(transitions)

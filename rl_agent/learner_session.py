@@ -5,7 +5,8 @@ later ones of the same problem widen the accepted env ranges), then one
 checked ``StepBatch`` at a time: it pairs rows into transitions, learns, and
 returns the actions to send. A step the env sent again gets the answer it
 already had, so no random draw depends on timing. It counts steps and
-episodes, keeps the checkpoint schedule and stops at ``max_steps``.
+episodes, keeps the checkpoint schedule and stops at ``max_steps``: the node
+does that (``account``) once the answer is sent, so the env steps meanwhile.
 
 A checkpoint that fails on a full or broken disk is not fatal: the error is
 reported once per kind, training goes on and the save is retried after
@@ -134,9 +135,17 @@ class LearnerSession:
         self.log(f'resumed from {self.plan.policy_path} at {self.stats.steps} steps')
 
     def answer(self, batch: StepBatch) -> ActionBatch | None:
-        """Learn from a checked step batch and return the actions for it (None: nothing to send)."""
+        """Learn from a checked step batch, count it, and return the actions for it (None: nothing to send)."""
+        reply, transitions = self.respond(batch)
+        if transitions is not None:
+            self.account(transitions)
+        return reply
+
+    def respond(self, batch: StepBatch) -> tuple[ActionBatch | None, Transitions | None]:
+        """``answer`` less the counting: the actions, and the new transitions to ``account`` for (None: none, as
+        for a step sent again)."""
         if self.done and self.plan.train or not len(batch):
-            return None
+            return None, None
         if self.first_step is None:
             self.first_step = self.clock()
         transitions, new = self.builder.add(batch.rows)
@@ -144,7 +153,7 @@ class LearnerSession:
         ids = batch.rows[:, :3].tobytes()
         known = self.answers.get(key)
         if not new.any() and known is not None and known[0] == ids:
-            return known[1]
+            return known[1], None
         if self.training:
             self.last_update = self.agent.update(transitions) or self.last_update
         actions, propensity = self._act(batch)
@@ -152,8 +161,7 @@ class LearnerSession:
                             np.asarray(actions, dtype=np.float64).reshape(len(batch), -1), propensity,
                             self.exploration())
         self.answers[key] = (ids, reply)
-        self._account(transitions)
-        return reply
+        return reply, transitions
 
     def _act(self, batch: StepBatch) -> tuple[np.ndarray, np.ndarray | None]:
         """The agent's actions for a batch, with their propensities when it offers them (None: unknown)."""
@@ -179,7 +187,7 @@ class LearnerSession:
         self.regret.total += float(truth.regret.sum())
         self.regret.pulls += len(truth)
 
-    def _account(self, transitions: Transitions) -> None:
+    def account(self, transitions: Transitions) -> None:
         """Count the moves, log every ``log_every`` episodes, checkpoint, and stop at ``max_steps``."""
         finished = self.stats.add(transitions)
         every_log = self.plan.log_every
