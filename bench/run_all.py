@@ -1,7 +1,7 @@
 """Run every benchmark in bench/ and print one table of their headline ratios (``make bench``).
 
 Why: each benchmark measures ours against a reference side by side and writes
-bench/results/<name>.json, but reading twelve files to see where the project stands is
+bench/results/<name>.json, but reading fourteen files to see where the project stands is
 slow. This runs each script as its own process (so one failing or hanging does not stop
 the rest: it gets a time limit, then SIGINT and SIGKILL for its whole process group),
 keeps each one's output in bench/results/run_all_logs/<name>.log, then reads the JSON files
@@ -124,6 +124,10 @@ def offline_peers(d: dict) -> str:
     return '; '.join(parts)
 
 
+def learner_step(d: dict) -> str:
+    return ', '.join(f'{r["num_envs"]} envs {r["us_per_message"]:.0f} us' for r in d['results'])
+
+
 def goal(d: dict) -> str:
     if 'goal' in d:
         return str(d['goal'])
@@ -144,6 +148,7 @@ BENCHMARKS: list[tuple[str, str, Callable[[dict], str]]] = [
     ('fault_training', "the kill -9 test's Q-learning, start value / optimal, 200 seeds", fault_training),
     ('bandit_curve', '10-armed testbed, 2000 x 1000 (no reference)', bandit_curve),
     ('gaussian_pendulum', 'Gaussian policy search on Pendulum-v1 vs random torques', gaussian_pendulum),
+    ('learner_step', "the learner node's Python per step message, in-process (no reference)", learner_step),
     ('closed_loop', 'env_sim <-> learner vs bare rclpy ping-pong, env-steps/s ratio', closed_loop),
     ('scale_out', 'one learner fed by 1, 2, 4 env nodes, speedup over 1', scale_out),
     ('gym_over_ros', 'RosVectorEnv over env_sim vs in-process Gymnasium, env-steps/s ratio', gym_over_ros),
