@@ -23,9 +23,13 @@ to the optimum); there ours also runs with the exact table.
 
 Times are the best of ``--repeats`` (5) fits of each, interleaved (a shared
 machine's load moves single runs by 2x); the million-transition case is
-fitted once by each, and MushroomRL is stopped after the iteration that
-passes ``--limit`` seconds (the JSON then says it did not finish, and gives
-its seconds per iteration so far and no policy value).
+fitted ``--big-repeats`` (3) times by each, and MushroomRL is stopped after the
+iteration that passes ``--limit`` seconds (the JSON then says it did not
+finish, and gives its seconds per iteration so far and no policy value).
+Every fit's policy is scored, and a value is the mean over the fits: ours
+fits with seeds ``--seed``, ``--seed`` + 1, ...; MushroomRL's forests take no
+seed and differ from fit to fit (its return on the 1M bag was 243 in one run,
+349 in the next), so one fit of each decides nothing.
 
     .venv/bin/python bench/fitted_q.py          # writes bench/results/fitted_q.json
 
@@ -93,9 +97,9 @@ def bag_data(spec: BagSpec) -> tuple[Transitions, dict]:
 
 
 def ours(regressor: str) -> Callable:
-    def fit(data: Transitions, num_actions: int, iterations: int, _limit: float) -> dict:
+    def fit(data: Transitions, num_actions: int, iterations: int, _limit: float, seed: int) -> dict:
         config = FittedQConfig(regressor=regressor, gamma=GAMMA, iterations=iterations, tolerance=0.0,
-                               holdout=0.0, trees=TREES, min_samples_leaf=MIN_SAMPLES_LEAF, n_jobs=N_JOBS)
+                               holdout=0.0, trees=TREES, min_samples_leaf=MIN_SAMPLES_LEAF, n_jobs=N_JOBS, seed=seed)
         started = time.perf_counter()
         result = fitted_q_iteration(data, config, num_actions)
         seconds = time.perf_counter() - started
@@ -106,7 +110,8 @@ def ours(regressor: str) -> Callable:
     return fit
 
 
-def mushroom(data: Transitions, num_actions: int, iterations: int, limit: float) -> dict:
+def mushroom(data: Transitions, num_actions: int, iterations: int, limit: float, _seed: int) -> dict:
+    """MushroomRL's FQI; its regressor takes no seed (its forests differ run to run)."""
     size = data.observation.shape[1]
     info = MDPInfo(Box(np.full(size, -np.inf), np.full(size, np.inf)), Discrete(num_actions), GAMMA, 1000)
     agent = FQI(info, EpsGreedy(0.0), ExtraTreesRegressor, n_iterations=iterations, quiet=True,
@@ -178,16 +183,21 @@ def run_case(name: str, data: Transitions, iterations: int, episodes: int, seed:
     case = {'env': name, **extra, 'transitions': len(data), 'iterations': iterations, 'repeats': repeats,
             'limit_seconds': limit}
     runs: dict[str, list[dict]] = {label: [] for label in FITS}
+    values: dict[str, list[dict]] = {label: [] for label in FITS}
     for repeat in range(repeats):  # interleaved, so a busy moment of the machine hits both
         for label, fit in FITS.items():
-            run = fit(data, num_actions, iterations, limit)
+            run = fit(data, num_actions, iterations, limit, seed + repeat)  # ours: a seed a fit
             runs[label].append(run)
+            if run['policy'] is not None:  # each fit's policy scored on the same seeded episodes
+                values[label].append(policy_value(name, run['policy'], episodes, seed))
             print(f'{name} ({len(data)}): {label:12s} {run["seconds"] / run["iterations"]:.3f} s/iteration '
-                  f'({run["iterations"]} iterations)', flush=True)
-            if repeat == 0:
-                case[label] = policy_value(name, run['policy'], episodes, seed) if run['policy'] else {}
+                  f'({run["iterations"]} iterations) {values[label][-1] if run["policy"] else ""}', flush=True)
     for label in FITS:
         best = min(runs[label], key=lambda run: run['seconds'] / run['iterations'])
+        scored = values[label]
+        case[label] = {key: float(np.mean([value[key] for value in scored])) for key in (scored[0] if scored else {})}
+        if scored:
+            case[label]['values_by_fit'] = scored  # the mean above is what the goal compares
         case[label].update(seconds=best['seconds'], iterations=best['iterations'],
                            seconds_per_iteration=best['seconds'] / best['iterations'],
                            finished=best.get('finished', True), all_seconds=[run['seconds'] for run in runs[label]],
@@ -214,6 +224,8 @@ def main() -> None:
     parser.add_argument('--episodes', type=int, default=50, help='greedy episodes where no model is known')
     parser.add_argument('--seed', type=int, default=1)
     parser.add_argument('--repeats', type=int, default=5, help='timed fits of each on the small cases; the best counts')
+    parser.add_argument('--big-repeats', type=int, default=3,
+                        help='fits of each on the 1M-transition bag (the value is their mean)')
     parser.add_argument('--limit', type=float, default=600.0, help='seconds MushroomRL gets on the 1M-transition bag')
     options = parser.parse_args()
     small = {'iterations': options.iterations, 'episodes': options.episodes, 'seed': options.seed,
@@ -224,8 +236,8 @@ def main() -> None:
                  extra={'data': 'random policy, in-process'}),
         run_case('FrozenLake-v1', random_data('FrozenLake-v1', 32, 300, options.seed), **small,
                  extra={'data': 'random policy, in-process'}),
-        run_case('CartPole-v1', big_data, options.big_iterations, options.episodes, options.seed, 1, options.limit,
-                 extra={'data': 'random policy, a bag recorded over DDS', **big_info}),
+        run_case('CartPole-v1', big_data, options.big_iterations, options.episodes, options.seed, options.big_repeats,
+                 options.limit, extra={'data': 'random policy, a bag recorded over DDS', **big_info}),
     ]
     versions = {name: importlib.metadata.version(name) for name in ('numpy', 'scikit-learn', 'mushroom-rl')}
     goals = {f'{case["env"]} {case["transitions"]}: {label} >= 2x MushroomRL at equal or better value':
