@@ -12,7 +12,7 @@ its output; the exit status of this script is 1 if any failed.
 
 ``make_bags.py`` is not run: it regenerates the small bags shipped in bags/ rather than
 measuring anything, and no benchmark reads them. Every benchmark runs with its defaults
-(about 45 minutes in all on 2 busy cores).
+(about 50 minutes in all on 2 busy cores).
 """
 
 from __future__ import annotations
@@ -209,7 +209,8 @@ def table(rows: list[dict]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('names', nargs='*', help='benchmarks to run (default: all)')
-    parser.add_argument('--timeout', type=float, default=1800, help='seconds per benchmark (default %(default)s)')
+    parser.add_argument('--timeout', type=float, default=2700,
+                        help='seconds per benchmark (default %(default)s: fitted_q takes up to about 30 min when busy)')
     options = parser.parse_args()
     unknown = set(options.names) - {name for name, _, _ in BENCHMARKS}
     if unknown:
