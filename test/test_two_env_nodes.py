@@ -23,12 +23,16 @@ after 17 updates, the long episodes a left-leaning state makes leave few updates
 
 from __future__ import annotations
 
+import re
+import signal
+
 import numpy as np
 import pytest
 
 from msg_bridge.contract import EnvInfo
 from rl_agent.algorithms import ALGORITHMS
 from rl_agent.policy_file import load_arrays, restore
+from rl_agent.processes import wait_until
 from rl_env_sim.envs import make_env
 from rl_env_sim.envs.hallway import RIGHT
 
@@ -37,24 +41,36 @@ NODES = ({'first_env_index': 0, 'seed': 11}, {'first_env_index': 1000, 'seed': 1
 MEANS = np.array([0.1, 0.3, 0.5, 0.7, 0.9])
 PULLS = 300
 """Fewest pulls each env of each node must have made."""
-LATE = 30_000
-"""Steps one node may make alone: a learner may hear the other node's latched env_info only at the next DDS
-heartbeat of its writer (about 3 s in Fast DDS), and max_steps counts the steps of both."""
-TRAINED = r'training done after \d+ steps'
+SAVE_EVERY = 1000
+"""Steps between the learner's checkpoints, whose log lines count its steps for the test."""
+BOTH_HEARD = r'learning from envs \[\d+, \d+\), \[\d+, \d+\) now'
+SAVED_AT = r'saved policy to .* at (\d+) steps'
 
 
 def env_indices(node: dict) -> np.ndarray:
     return node['first_env_index'] + np.arange(ENVS_PER_NODE)
 
 
-def train(launch, tmp_path, env: dict, learner: dict, max_steps: int) -> None:
-    """Two env nodes and a learner until it has saved its policy after ``max_steps`` steps (over both nodes)."""
+def train(launch, tmp_path, env: dict, learner: dict, steps_after: int) -> None:
+    """Two env nodes and a learner until it has made ``steps_after`` steps since it heard both, then stopped (with
+    SIGINT it saves its policy).
+
+    Counted from hearing both, not from its start: the learner may hear the second node's latched env_info only
+    at the next DDS heartbeat of its writer (about 3 s in Fast DDS), and how many steps one node makes alone
+    meanwhile is the learner's speed. The first checkpoint after both were heard bounds the step count then.
+    """
     for node in NODES:
         launch('env_sim', {**env, **node, 'num_envs': ENVS_PER_NODE}).wait_for('serving', timeout=30)
-    process = launch('learner', {**learner, 'policy_path': str(tmp_path / 'policy'), 'max_steps': max_steps,
-                                 'exit_when_done': True})
-    process.wait_for(TRAINED, timeout=120)
-    process.process.wait(timeout=20)
+    process = launch('learner', {**learner, 'policy_path': str(tmp_path / 'policy'), 'checkpoint_every': SAVE_EVERY})
+    heard = process.wait_for(BOTH_HEARD, timeout=60).end()
+
+    def saves() -> list[int]:
+        return [int(steps) for steps in re.findall(SAVED_AT, process.output()[heard:])]
+
+    wait_until(lambda: len(saves()) > 1 and saves()[-1] - saves()[0] >= steps_after, 120,
+               f'{steps_after} steps of the learner after it heard both env nodes')
+    process.process.send_signal(signal.SIGINT)  # the learner's way to stop: it saves, then exits 0
+    process.process.wait(timeout=30)
     print(process.output()[-2000:])
     assert process.process.returncode == 0 and 'Traceback' not in process.output(), process.output()
 
@@ -63,7 +79,7 @@ def train(launch, tmp_path, env: dict, learner: dict, max_steps: int) -> None:
 def test_bandits_learn_every_env_of_both_nodes_in_its_own_row(launch, tmp_path, algorithm):
     env = {'env': 'bernoulli_bandit', 'max_episode_steps': 100_000,
            'env_options': f"'{{means: {MEANS.tolist()}}}'"}
-    train(launch, tmp_path, env, {'algorithm': algorithm, 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS + LATE)
+    train(launch, tmp_path, env, {'algorithm': algorithm, 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS)
     arrays, _ = load_arrays(tmp_path / 'policy')
     order = np.argsort(arrays['env_index'])
     assert arrays['env_index'][order].tolist() == [*env_indices(NODES[0]), *env_indices(NODES[1])]
@@ -79,7 +95,7 @@ def test_bandits_learn_every_env_of_both_nodes_in_its_own_row(launch, tmp_path, 
 
 def test_linucb_learns_each_contextual_env_of_both_nodes(launch, tmp_path):
     train(launch, tmp_path, {'env': 'contextual_bandit', 'max_episode_steps': 100_000},
-          {'algorithm': 'linucb', 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS + LATE)
+          {'algorithm': 'linucb', 'seed': 3}, 2 * ENVS_PER_NODE * 3 * PULLS)
     info = EnvInfo('contextual_bandit', ENVS_PER_NODE, 5, num_actions=10)
     entry = ALGORITHMS['linucb']
     agent = entry.build(info, entry.config())
@@ -101,7 +117,7 @@ def test_linucb_learns_each_contextual_env_of_both_nodes(launch, tmp_path):
 def test_policy_search_finite_differences_learn_from_both_nodes(launch, tmp_path):
     learner = {'algorithm': 'policy_search', 'estimator': 'finite_difference', 'directions': 'random',
                'learning_rate': 0.01, 'episodes_per_update': 2, 'perturbation': 0.5, 'gamma': 0.99, 'seed': 0}
-    train(launch, tmp_path, {'env': 'hallway'}, learner, 20_000 + LATE)
+    train(launch, tmp_path, {'env': 'hallway'}, learner, 20_000)
     arrays, metadata = load_arrays(tmp_path / 'policy')
     entry = ALGORITHMS['policy_search']
     agent = entry.build(EnvInfo('hallway', 2 * ENVS_PER_NODE, 1, num_actions=2, num_states=11), entry.config())
