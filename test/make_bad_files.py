@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from msg_bridge.bags import ENV_INFO_TOPIC, STEP_TOPIC, Writer  # noqa: E402
-from msg_bridge.bags.mcap import MAGIC, McapFile  # noqa: E402
+from msg_bridge.bags.mcap import MAGIC, ChunkRef, McapFile  # noqa: E402
 from msg_bridge.bags.schema import encode_float64_multiarray, encode_string  # noqa: E402
 from msg_bridge.contract import (  # noqa: E402
     ACTION,
@@ -168,12 +168,21 @@ def index_corrupt(good: Path, target: Path) -> Path:
     return target
 
 
+def chunk_of(file: Path, index: int) -> ChunkRef:
+    """Where the ``index``-th chunk of an .mcap file is (its reader closed again: no file left to the GC)."""
+    mcap = McapFile(file)
+    try:
+        return mcap.chunks[index]
+    finally:
+        mcap.close()
+
+
 def chunk_claims(good: Path, target: Path, size: int) -> Path:
     """The second chunk's header declares ``size`` uncompressed bytes."""
     _copy(good, target)
     file = _mcap(target)
     data = bytearray(file.read_bytes())
-    chunk = McapFile(file).chunks[1]
+    chunk = chunk_of(file, 1)
     struct.pack_into('<Q', data, chunk.offset + 9 + 16, size)
     file.write_bytes(bytes(data))
     return target
@@ -202,7 +211,7 @@ def bomb(good: Path, target: Path, compression: str, declared: int, announce: bo
     _copy(good, target)
     file = _mcap(target)
     data = file.read_bytes()
-    chunk = McapFile(file).chunks[1]
+    chunk = chunk_of(file, 1)
     payload = (_zstd_zeros if compression == 'zstd' else _lz4_zeros)(GIB, announce)
     name = compression.encode()
     body = (struct.pack('<QQQI', chunk.start_time, chunk.end_time, declared, 0) + struct.pack('<I', len(name))

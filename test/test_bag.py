@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from make_bad_files import chunk_of
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.serialization import deserialize_message, serialize_message
@@ -23,7 +24,6 @@ from std_msgs.msg import Float64MultiArray, String
 
 from msg_bridge.bags import BagWarning, Reader, Writer, env_info, read_steps, transitions
 from msg_bridge.bags import metadata as bag_metadata
-from msg_bridge.bags.mcap import McapFile
 from msg_bridge.bags.metadata import qos_profile
 from msg_bridge.bags.schema import DELIMITER, encode_float64_multiarray, encode_string, message_definition
 from msg_bridge.codec import EnvInfo, StepBatch, encode_env_info, encode_step, step_array, step_columns_label
@@ -268,7 +268,7 @@ def test_bag_bad_input_names_the_file(tmp_path):
     corrupt = tmp_path / 'corrupt'
     shutil.copytree(path, corrupt)
     file = corrupt / 'run_0.mcap'
-    chunk = McapFile(file).chunks[3]
+    chunk = chunk_of(file, 3)
     data = bytearray(file.read_bytes())
     data[chunk.data_start + 10:chunk.data_start + 30] = b'\xff' * 20
     file.write_bytes(bytes(data))

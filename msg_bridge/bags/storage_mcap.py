@@ -44,7 +44,13 @@ class McapBag:
     """The .mcap files of one bag, opened for reading (``BagStorage`` for ``mcap``)."""
 
     def __init__(self, paths: list[Path]) -> None:
-        self.files = [McapFile(path) for path in paths]
+        self.files: list[McapFile] = []
+        try:
+            for path in paths:
+                self.files.append(McapFile(path))
+        except BagError:  # a file that does not open: the ones opened before it are closed, not left to the GC
+            self.close()
+            raise
 
     @property
     def paths(self) -> list[Path]:
