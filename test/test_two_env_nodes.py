@@ -117,7 +117,7 @@ def test_linucb_learns_each_contextual_env_of_both_nodes(launch, tmp_path):
 def test_policy_search_finite_differences_learn_from_both_nodes(launch, tmp_path):
     learner = {'algorithm': 'policy_search', 'estimator': 'finite_difference', 'directions': 'random',
                'learning_rate': 0.01, 'episodes_per_update': 2, 'perturbation': 0.5, 'gamma': 0.99, 'seed': 0}
-    train(launch, tmp_path, {'env': 'hallway'}, learner, 20_000)
+    train(launch, tmp_path, {'env': 'hallway'}, learner, 50_000)  # the docstring's 50,000 steps, with both nodes
     arrays, metadata = load_arrays(tmp_path / 'policy')
     entry = ALGORITHMS['policy_search']
     agent = entry.build(EnvInfo('hallway', 2 * ENVS_PER_NODE, 1, num_actions=2, num_states=11), entry.config())
