@@ -69,7 +69,8 @@ __all__ = [
     'StepBatch', 'ActionBatch', 'EnvInfo', 'GroundTruthBatch', 'BatchRequest', 'ReplayBatch',
     'STEP_COLUMNS', 'ACTION_COLUMNS', 'step_columns_label', 'action_columns_label',
     'encode_step', 'accept_steps', 'accept_step_rows', 'decode_step', 'step_array',
-    'encode_action', 'action_rows', 'accept_actions', 'accept_action_rows', 'decode_action', 'rows_message',
+    'encode_action', 'action_message', 'action_rows', 'accept_actions', 'accept_action_rows', 'decode_action',
+    'rows_message',
     'encode_env_info', 'decode_env_info',
     'encode_batch_request', 'decode_batch_request', 'encode_replay_batch', 'decode_replay_batch',
     'encode_ground_truth', 'decode_ground_truth', 'encode_metrics', 'decode_metrics',
@@ -171,7 +172,11 @@ def decode_step(msg: Float64MultiArray, info: EnvInfo | None = None, envs: EnvRa
 def encode_action(batch: ActionBatch) -> Float64MultiArray:
     """Build the action message answering some rows of a step batch (propensity and exploration NaN where the
     batch has none)."""
-    rows = action_rows(batch)
+    return action_message(action_rows(batch))
+
+
+def action_message(rows: np.ndarray) -> Float64MultiArray:
+    """The action message of rows ``action_rows`` built, labelled by their action width."""
     return rows_message(rows, action_columns_label(rows.shape[1] - len(ACTION_COLUMNS) - len(ACTION_TRAILING)))
 
 

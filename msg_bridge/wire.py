@@ -30,6 +30,7 @@ from msg_bridge.codec import (
     accept_actions,
     accept_step_rows,
     accept_steps,
+    action_message,
     action_rows,
     rows_message,
 )
@@ -158,9 +159,7 @@ class Wires:
         """The action message of ``batch``: the wire's bytes when its shape is known, else ``encode_action``'s."""
         rows = action_rows(batch)
         wire = self.actions.get(rows.shape)
-        if wire is None:  # what encode_action builds, from the rows at hand
-            return rows_message(rows, action_columns_label(rows.shape[1] - len(ACTION_COLUMNS) - len(ACTION_TRAILING)))
-        return wire.encode(rows)
+        return action_message(rows) if wire is None else wire.encode(rows)
 
 
 def _message(serialized: bytes, what: str) -> Float64MultiArray:
