@@ -38,10 +38,10 @@ class EpisodeStats:
         self.running = grow_rows(self.running, len(self.slots))
         self.length = grow_rows(self.length, len(self.slots))
         ended = transitions.terminated | transitions.truncated
+        finished = int(np.count_nonzero(ended))
         if repeats is None:
             self.running[env] += transitions.reward
             self.length[env] += 1
-            finished = int(np.count_nonzero(ended))
             if finished:
                 self._finish(env[ended], transitions.select(ended))
         else:  # several moves of one env in a batch: take them in order
@@ -50,7 +50,6 @@ class EpisodeStats:
                 self.length[env[row]] += 1
                 if ended[row]:
                     self._finish(env[row:row + 1], transitions.select(slice(row, row + 1)))
-            finished = int(ended.sum())
         self.episodes += finished
         return finished
 
