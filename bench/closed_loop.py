@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import array
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ from spy_shares import LEGEND, py_spy, record, shares  # noqa: E402
 from msg_bridge.codec import ACTION_COLUMNS, STEP_COLUMNS  # noqa: E402
 from msg_bridge.contract import ACTION_TRAILING  # noqa: E402
 from rl_agent.policy_file import load_arrays  # noqa: E402
-from rl_agent.processes import NodeProcess, local_ros_environment  # noqa: E402
+from rl_agent.processes import NodeProcess, cpu_seconds, local_ros_environment  # noqa: E402
 
 ENV = 'FrozenLake-v1'
 STEP_WIDTH = len(STEP_COLUMNS) + 2  # action[1] + obs[1]
@@ -120,13 +119,9 @@ def loop_nodes(num_envs: int, env: dict[str, str], out: Path, learner: dict) -> 
             NodeProcess.node('learner', {'log_every': 10**9, **learner}, env, out)]
 
 
-def cpu_seconds(pid: int) -> tuple[float, float]:
-    """The CPU seconds (utime + stime) of a process, all threads, and of its main thread."""
-    seconds = []
-    for stat in (Path(f'/proc/{pid}/stat'), Path(f'/proc/{pid}/task/{pid}/stat')):
-        fields = stat.read_text().rsplit(')', 1)[1].split()
-        seconds.append((int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK'))
-    return seconds[0], seconds[1]
+def process_cpu(pid: int) -> tuple[float, float]:
+    """The CPU seconds of a process, all threads, and of its main thread."""
+    return cpu_seconds(pid), cpu_seconds(pid, thread=pid)
 
 
 def side_shares(num_envs: int, seconds: float, out: Path) -> dict:
@@ -136,11 +131,11 @@ def side_shares(num_envs: int, seconds: float, out: Path) -> dict:
         nodes[1].wait_for(r'train: ', timeout=60)
         time.sleep(0.5)  # the first answers, matching, the first allocations
         pids = {'env_sim': nodes[0].process.pid, 'learner': nodes[1].process.pid}
-        cpu, start = {name: cpu_seconds(pid) for name, pid in pids.items()}, time.monotonic()
+        cpu, start = {name: process_cpu(pid) for name, pid in pids.items()}, time.monotonic()
         (out / f'spy_{num_envs}').mkdir(exist_ok=True)
         paths = record(pids, seconds, out / f'spy_{num_envs}')
         elapsed = time.monotonic() - start
-        return {name: {**shares(paths[name]), **cpu_shares(cpu[name], cpu_seconds(pid), elapsed)}
+        return {name: {**shares(paths[name]), **cpu_shares(cpu[name], process_cpu(pid), elapsed)}
                 for name, pid in pids.items()}
     finally:
         for node in reversed(nodes):

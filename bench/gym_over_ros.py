@@ -44,14 +44,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rl_agent.gym_env import RosVectorEnv  # noqa: E402
-from rl_agent.processes import NodeProcess, claim_domain, release_domain  # noqa: E402
+from rl_agent.processes import NodeProcess, claim_domain, cpu_seconds, release_domain  # noqa: E402
 
 ENV = 'CartPole-v1'
 SEED = 7
 WARMUP_SECONDS = 0.5
 GOAL_AT_64 = 0.5
 PPO_GOAL = 0.8
-TICKS = os.sysconf('SC_CLK_TCK')
 ROS_KEYS = ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE', 'RMW_IMPLEMENTATION')
 
 
@@ -70,10 +69,6 @@ def join_domain(environment: dict[str, str]) -> None:
     os.environ.update({key: environment[key] for key in ROS_KEYS})
     os.environ.pop('ROS_STATIC_PEERS', None)
 
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICKS  # utime + stime
 
 
 def agent_rate(env: gym.vector.VectorEnv, seconds: float) -> float:

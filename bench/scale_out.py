@@ -20,15 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rl_agent.policy_file import load_arrays  # noqa: E402
-from rl_agent.processes import NodeProcess, local_ros_environment  # noqa: E402
+from rl_agent.processes import NodeProcess, cpu_seconds, local_ros_environment  # noqa: E402
 
 ENVS_PER_NODE = 256
-TICKS = os.sysconf('SC_CLK_TCK')
 
-
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICKS  # utime + stime
 
 
 def run(env_nodes: int, seconds: float, out: Path) -> dict:

@@ -26,7 +26,8 @@ from typing import IO
 
 from msg_bridge.config import parameter_arguments
 
-__all__ = ['claim_domain', 'release_domain', 'NodeProcess', 'wait_until', 'executable', 'local_ros_environment']
+__all__ = ['claim_domain', 'release_domain', 'NodeProcess', 'wait_until', 'executable', 'local_ros_environment',
+           'cpu_seconds']
 
 
 DOMAIN_LOCKS = Path(tempfile.gettempdir()) / 'ros2_rl-domains'
@@ -90,6 +91,13 @@ def executable(name: str) -> str:
     if found is None:
         raise FileNotFoundError(f'executable {name!r} is not installed; run `make test` or `make demo`')
     return found
+
+
+def cpu_seconds(pid: int, thread: int | None = None) -> float:
+    """The CPU seconds (user and system) a process has used, all its threads, or only ``thread`` of it (Linux)."""
+    stat = Path(f'/proc/{pid}/stat' if thread is None else f'/proc/{pid}/task/{thread}/stat')
+    fields = stat.read_text().rsplit(')', 1)[1].split()  # after the command, which may hold spaces
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
 def wait_until(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.02) -> None:

@@ -9,11 +9,12 @@ from __future__ import annotations
 import os
 import re
 import sys
+import time
 from collections.abc import Iterator
 
 import pytest
 
-from rl_agent.processes import PATIENCE, NodeProcess
+from rl_agent.processes import PATIENCE, NodeProcess, cpu_seconds
 
 
 @pytest.fixture
@@ -52,3 +53,14 @@ def test_wait_for_a_node_that_logs_forever_ends_at_patience_times_its_timeout(sc
         chatty.wait_for('never', timeout=2.0)
     waited = re.match(r'timed out after (\d+) s', str(raised.value))
     assert waited is not None and int(waited.group(1)) == PATIENCE * 2  # bounded, though the node never went quiet
+
+
+def test_cpu_seconds_grow_with_the_work_of_a_process_and_of_its_main_thread():
+    pid = os.getpid()
+    before, main_before = cpu_seconds(pid), cpu_seconds(pid, thread=pid)
+    deadline = time.process_time() + 0.3
+    while time.process_time() < deadline:  # 0.3 s of this thread's CPU, by the kernel's own count
+        pass
+    after, main_after = cpu_seconds(pid), cpu_seconds(pid, thread=pid)
+    assert main_after - main_before >= 0.25 and after - before >= main_after - main_before - 0.02
+    assert after >= main_after
