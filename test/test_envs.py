@@ -259,3 +259,15 @@ def test_episodes_begun_while_waiting_for_actions_change_no_step(env_id, seed):
     assert len(early) == len(usual) > 150 * 5 + 10  # resets came between the steps
     assert sum(int(output.sum()) for output in usual if output.dtype == bool) >= 20  # and restarts
     assert all(np.array_equal(mine, theirs) for mine, theirs in zip(early, usual))
+
+
+@pytest.mark.parametrize('bad', [-1.0, 4.0, 1e300, -1e300, float('nan'), float('inf')])
+def test_a_tabular_env_refuses_an_action_outside_its_actions_naming_it(bad):
+    """In-process callers (env_sim checks actions first): a wrong action never steps another (s, a) row."""
+    env = make_env('FrozenLake-v1', 3)
+    env.reset(seed=0)
+    before = env.state.copy()
+    with pytest.raises(ValueError, match=rf"FrozenLake-v1: action {re.escape(repr(bad))} is not in \[0, 4\)"):
+        env.step(np.array([1.0, bad, 2.0]))
+    assert np.array_equal(env.state, before)  # nothing stepped
+    env.step(np.array([0, 3, 2]))  # the env goes on

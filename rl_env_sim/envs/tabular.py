@@ -94,10 +94,12 @@ class TabularEnv(BatchEnv):
 
     def _transition(self, actions: np.ndarray, active: np.ndarray) -> StepResult:
         # Ended rows step too (it is cheaper than masking); the base ignores them.
-        actions = actions.astype(np.int64).reshape(-1)
+        given = np.asarray(actions).reshape(-1)
+        with np.errstate(invalid='ignore'):  # NaN and the huge cast to some integer; refused below by value
+            actions = given.astype(np.int64)
         if actions.min() < 0 or actions.max() >= self.num_actions:  # it would step another (s, a) row
-            bad = actions[(actions < 0) | (actions >= self.num_actions)][0]
-            raise ValueError(f'{self.name}: action {bad} is not in [0, {self.num_actions})')
+            bad = given[(actions < 0) | (actions >= self.num_actions)][0]
+            raise ValueError(f'{self.name}: action {bad.item()!r} is not in [0, {self.num_actions})')
         pair = self.state * self.num_actions + actions  # the (s, a) row
         draw = self.np_random.random(self.num_envs)
         outcome = np.count_nonzero(draw[:, None] >= self._cumulative.take(pair, axis=0), axis=1)
