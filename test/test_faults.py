@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 
 import pytest
@@ -9,6 +10,7 @@ from test_closed_loop import GAMMA, TRAINED, exact_values
 
 from msg_bridge.bags import read_steps
 from rl_agent.policy_file import load_arrays
+from rl_agent.processes import wait_until
 
 ENV = {'env': 'FrozenLake-v1', 'num_envs': 64, 'resend_period': 0.2}
 TRAINING_ENV = {**ENV, 'num_envs': 256}
@@ -51,6 +53,16 @@ def test_kill_9_of_env_and_learner_mid_training_still_reaches_95_percent(launch,
     assert learned >= 0.95 * optimal
 
 
+STEPS_WITH_REPLAY = 170_000
+"""Steps after the replay node's restart: with the steps before the kill, about the 200,000 of bench/fuzz_step_size."""
+
+
+def learner_steps(learner) -> int:
+    """The env steps of the learner's newest progress line (0 before the first)."""
+    found = re.findall(r' steps=(\d+) ', learner.output())
+    return int(found[-1]) if found else 0
+
+
 @pytest.mark.slow
 def test_kill_9_of_replay_buffer_and_recorder_keeps_the_rest_running_and_the_bag_readable(launch, tmp_path):
     env = launch('env_sim', ENV)
@@ -59,7 +71,7 @@ def test_kill_9_of_replay_buffer_and_recorder_keeps_the_rest_running_and_the_bag
     replay_parameters = {'persist_path': str(tmp_path / 'replay.npz'), 'persist_every': 500}
     replay = launch('replay_buffer', replay_parameters)
     learner = launch('learner', {
-        'policy_path': str(tmp_path / 'policy'), 'max_steps': 200_000, 'epsilon_decay_steps': 50_000,
+        'policy_path': str(tmp_path / 'policy'), 'epsilon_decay_steps': 50_000,
         'gamma': GAMMA, 'replay': True, 'replay_updates': 1, 'log_every': 100,
         'alpha': 0.02, 'replay_batch_size': 128,  # with replay, alpha 0.05 misses 95% on some seeds: see
         # test_fuzz_nodes and bench/fuzz_step_size.py (this setting: min 0.980 of optimal over seeds 0-39)
@@ -77,7 +89,13 @@ def test_kill_9_of_replay_buffer_and_recorder_keeps_the_rest_running_and_the_bag
     assert env.process.poll() is None and learner.process.poll() is None
 
     launch('replay_buffer', replay_parameters).wait_for(r'loaded \d+ transitions', timeout=30)
-    learner.wait_for(TRAINED, timeout=180)
+    # Counted from the replay node's return, not from the start: how many steps the learner makes alone
+    # (from real steps only) while a new replay node starts is its speed, and this setting learns with replay.
+    restarted_at = learner_steps(learner)
+    wait_until(lambda: learner_steps(learner) >= restarted_at + STEPS_WITH_REPLAY, 180,
+               f'{STEPS_WITH_REPLAY} steps of the learner after the replay node came back')
+    learner.process.send_signal(signal.SIGINT)  # it saves its policy, then exits 0
+    assert learner.process.wait(timeout=30) == 0, learner.output()[-2000:]
     arrays, _ = load_arrays(tmp_path / 'policy')
     learned, optimal = exact_values('FrozenLake-v1', arrays['q_values'])
     assert learned >= 0.95 * optimal
