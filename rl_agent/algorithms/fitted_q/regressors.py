@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from rl_agent.algorithms.fitted_q.fit_processes import fit_each
 from rl_agent.algorithms.fitted_q.qfunctions import (
     SMALL_BATCH,
     BoostedQ,
@@ -192,6 +193,8 @@ class HistBoostingRegressor:
     so a tree's split search costs the bins, not the rows, and the work per round grows linearly with the data.
 
     No early stopping (it would hold out a random part of the rows): every round of ``boosting_rounds`` is fitted.
+    Below ``OPENMP_ROWS`` rows an action, where a fit would keep to one OpenMP thread, the actions' models are
+    fitted side by side in worker processes (``fit_processes``), the same models on n_jobs cores.
     """
 
     def __init__(self, observation: np.ndarray, action: np.ndarray, num_actions: int, config: FittedQConfig):
@@ -211,14 +214,21 @@ class HistBoostingRegressor:
         a loaded 2-core machine); the fit is the same."""
         return self.controller.limit(limits=self.threads if rows >= OPENMP_ROWS else 1, user_api='openmp')
 
+    def _settings(self, action: int) -> dict:
+        config = self.config
+        return {'max_iter': config.boosting_rounds, 'learning_rate': config.learning_rate,
+                'max_leaf_nodes': config.leaves, 'early_stopping': False, 'random_state': config.seed + action}
+
     def fit(self, target: np.ndarray) -> BoostedQ:
-        models = []
-        with self._openmp(self.fewest_rows):
-            for a, (rows, inputs) in enumerate(zip(self.data.rows, self.data.inputs)):
-                model = self.model_class(max_iter=self.config.boosting_rounds, learning_rate=self.config.learning_rate,
-                                         max_leaf_nodes=self.config.leaves, early_stopping=False,
-                                         random_state=self.config.seed + a)
-                models.append(model.fit(inputs, target[rows]))
+        settings = [self._settings(a) for a in range(len(self.data.rows))]
+        targets = [target[rows] for rows in self.data.rows]
+        if self.threads > 1 and len(settings) > 1 and self.fewest_rows < OPENMP_ROWS:
+            # One OpenMP thread a model would leave the other cores idle: the actions' models on processes.
+            models = fit_each(list(zip(settings, self.data.inputs, targets)), self.threads)
+        else:
+            with self._openmp(self.fewest_rows):
+                models = [self.model_class(**kwargs).fit(inputs, y)
+                          for kwargs, inputs, y in zip(settings, self.data.inputs, targets)]
 
         def predict(observation: np.ndarray) -> np.ndarray:
             with self._openmp(len(observation)):
