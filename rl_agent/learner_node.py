@@ -222,8 +222,11 @@ class LearnerNode(Node):
             self.account(transitions)  # counts, checkpoint, max_steps: while the env steps on the answer
         else:
             self.account(transitions)  # first: the step that reaches max_steps asks for no mini-batch
-            requests = self.replay.request(self.config.replay_updates) if session.training else []
-            self.pacer.send(self.wires.answer(actions), requests)
+            if transitions is None:  # a step sent again: no new mini-batch, and a held answer still goes once
+                self.pacer.again(self.wires.answer(actions))
+            else:
+                requests = self.replay.request(self.config.replay_updates) if session.training else []
+                self.pacer.send(self.wires.answer(actions), requests)
         if len(session.stats.finished):
             for row in self.metrics.rows(session, self.drops.total()):  # one episode a message: data[2] plots each
                 self.metrics_publisher.publish(self.metrics_wire.encode(row[None]))

@@ -127,6 +127,16 @@ class ReplayPacer:
             return
         self.held.append((action, requests, time.monotonic() + self.wait))
 
+    def again(self, action: Float64MultiArray | bytes) -> None:
+        """Send ``action``, the answer to a step sent again, at once unless it is held.
+
+        Held, it goes when released: a copy now would let the env move on before the step's mini-batches are
+        learned, and a new request for it would add to the replay node's queue, so that on a loaded machine
+        each resend made the next answer later still (a resend storm).
+        """
+        if not any(held == action for held, _, _ in self.held):
+            self.publish(action)
+
     def release(self) -> None:
         """Send the held actions whose mini-batches are all learned, and those held ``wait`` seconds."""
         now, held, self.held = time.monotonic(), self.held, []

@@ -17,6 +17,8 @@ import signal
 
 import pytest
 
+from rl_agent.processes import wait_until
+
 STEPS = 200
 BATCH = 32_768
 
@@ -72,3 +74,42 @@ def test_replay_wait_a_replay_node_that_stops_answering_slows_the_learner_never_
     # Each unanswered request holds one action 0.02 s; with max_pending (4 x replay_updates) unanswered, the
     # learner asks no more and acts at once, until the client forgets them (after 1 s) and asks again.
     assert int(late.group(1)) >= 4
+
+
+
+def resends_while_held(launch) -> tuple[str, str]:
+    """The learner's and env_sim's logs of a run in which every answer is held (replay_wait 0.5 s: the
+    replay node is stopped, alive on the graph, answering nothing) while env_sim sends its step again every
+    0.1 s (its watch period), for 8 step messages."""
+    env = launch('env_sim', {'env': 'FrozenLake-v1', 'num_envs': 1, 'resend_period': 0.01})
+    replay = launch('replay_buffer', {'capacity': 1000})
+    replay.wait_for('storing transitions', timeout=30)
+    learner = launch('learner', {'replay': True, 'replay_updates': 1, 'replay_wait': 0.5, 'log_every': 1})
+    learner.wait_for(r'episodes=\d+ steps=\d+', timeout=60)
+    replay.process.send_signal(signal.SIGSTOP)
+    try:
+        stopped_at = learner_steps(learner)
+        wait_until(lambda: learner_steps(learner) >= stopped_at + 8, 60, '8 steps with the replay node stopped')
+    finally:
+        replay.process.send_signal(signal.SIGCONT)
+    learner.interrupt(timeout=10)
+    env.interrupt(timeout=5)
+    return learner.output(), env.output()
+
+
+def learner_steps(learner) -> int:
+    return int(re.findall(r'episodes=\d+ steps=(\d+)', learner.output())[-1])
+
+
+@pytest.mark.slow
+def test_replay_wait_a_step_sent_again_asks_for_no_mini_batch_and_its_held_answer_goes_once(launch):
+    learner, env = resends_while_held(launch)
+    ignored = env.split('stopping:')[-1]
+    second_answers = sum(int(count) for count in re.findall(r'(\d+) (?:stale|duplicate)', ignored))
+    late = int(re.search(r'(\d+) actions sent after waiting', learner).group(1))
+    print(f'{late} actions sent late, {second_answers} answers env_sim ignored (stale or duplicate)')
+    # Each step with the node stopped was held its 0.5 s. Before, none was (0 late): each repeat asked for
+    # one more mini-batch and held one more copy of the answer, until max_pending (4) was reached and the
+    # next repeat sent the answer at once, so the env moved on before its mini-batches were learned.
+    assert late >= 8, learner[-2000:]
+    assert second_answers <= 2, env[-2000:]  # the held answer went once (a repeat may cross its release)
