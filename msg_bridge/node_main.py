@@ -21,8 +21,9 @@ prints the node's parameters from the config classes its ``main`` names and
 exits 0: no rclpy context, no node, no DDS participant, so it is quick and a
 recorder writes no bag. Once the node is built, every parameter given on the
 command line or in a params file that the node did not declare gets one
-warning naming the closest declared name; the node starts all the same, as
-ROS nodes do.
+warning naming the closest declared name, and a params file with no entry for
+the node one warning (``params_files``); the node starts all the same, as ROS
+nodes do.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from rclpy.utilities import remove_ros_args
 
 from msg_bridge.errors import ConfigError, PolicyFileError
 from msg_bridge.node_help import ParameterGroup, help_text, unknown_parameter_warnings, wants_help
+from msg_bridge.params_files import unmatched_params_files
 
 __all__ = ['run_node']
 
@@ -71,12 +73,14 @@ def _help_requested(arguments: list[str]) -> bool:
     return wants_help(user_arguments[1:])
 
 
-def _warn_unknown_parameters(node: Node, groups: Sequence[ParameterGroup]) -> None:
+def _warn_unknown_parameters(node: Node, groups: Sequence[ParameterGroup], arguments: list[str]) -> None:
     # Jazzy's rclpy has no public accessor for the overrides; _parameter_overrides is the dict
     # declare_parameter reads, holding what rcl matched to this node ("/**", its name, its full name).
     given = node._parameter_overrides.keys()
     declared = node.list_parameters([], 0).names
     for line in unknown_parameter_warnings(given, declared, groups):
+        node.get_logger().warning(line)
+    for line in unmatched_params_files(arguments, node.get_fully_qualified_name()):
         node.get_logger().warning(line)
 
 
@@ -110,7 +114,7 @@ def run_node(build: Callable[[], Node], args: list[str] | None = None,
     node = None
     try:
         node = build()
-        _warn_unknown_parameters(node, groups)
+        _warn_unknown_parameters(node, groups, arguments)
         executor = EventsExecutor()
         executor.add_node(node)
         while rclpy.ok() and not getattr(node, 'finished', False) and not _StopRequest.requested:

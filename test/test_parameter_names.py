@@ -72,3 +72,33 @@ def test_eval_mode_logs_no_exploration_rate(launch, tmp_path):
     evaluator.wait_for(r'episodes=\d+ steps=\d+ mean_return=', timeout=30)
     evaluator.interrupt(timeout=5)
     assert 'epsilon' not in evaluator.output() and 'updates=' not in evaluator.output()
+
+
+NODE_KEYS = [  # (key of the file's one entry, the node's namespace)
+    ('env_sim', ''), ('/env_sim', ''), ('/**', ''), ('envsim', ''),
+    ('env_sim', '/robot1'), ('/robot1/env_sim', '/robot1'), ('/**/env_sim', '/robot1'), ('/*/env_sim', '/robot1'),
+    ('/*', ''), ('/*', '/robot1'), ('/robot1/*', '/robot1'), ('/robot2/env_sim', '/robot1'), ('/**/env_si', ''),
+]
+
+
+@pytest.mark.parametrize(('key', 'namespace'), NODE_KEYS)
+def test_a_params_file_with_no_entry_for_the_node_is_one_warning_exactly_when_rclpy_reads_none_of_it(
+        key, namespace, probe, ros_env, tmp_path):
+    # The ground truth is rclpy itself: whether the node's num_envs is the file's 4 or the default 1.
+    params = tmp_path / 'params.yaml'
+    params.write_text(f'{key}:\n  ros__parameters:\n    num_envs: 4\n')
+    remap = ['-r', f'__ns:={namespace}'] if namespace else []
+    node = NodeProcess([executable('env_sim'), '--ros-args', *remap, '--params-file', str(params)], ros_env,
+                       tmp_path / 'env_sim.log')
+    try:
+        assert probe.call(Trigger, f'{namespace}/env_sim/reset', Trigger.Request()).success
+        values = probe.call(GetParameters, f'{namespace}/env_sim/get_parameters',
+                            GetParameters.Request(names=['num_envs'])).values
+        read = values[0].integer_value == 4
+        lines = warnings(node.output())
+        assert (lines == []) == read, lines
+        if not read:
+            assert len(lines) == 1 and f'params file {params}: no entry for this node' in lines[0], lines
+            assert f"'/{key.lstrip('/')}'" in lines[0] and f"'{namespace}/env_sim'" in lines[0], lines
+    finally:
+        node.stop()
