@@ -106,6 +106,27 @@ def test_fitted_q_saved_arrays_rebuild_the_same_q(regressor):
     np.testing.assert_allclose(rebuilt.values(observation), result.q.values(observation), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize('regressor', ['linear', 'extra_trees', 'hist_boosting'])
+@pytest.mark.parametrize('seed', [0, 1])
+def test_fitted_q_an_action_the_data_never_take_is_never_chosen(regressor, seed):
+    # The data of a policy that never leaves the car unpushed (as a greedy recording, or a split that held out
+    # every episode with that action): before, hist_boosting failed in scikit-learn and extra_trees made every
+    # Q NaN. MountainCar-v0's actions: push left, none, push right.
+    env = make_env('MountainCar-v0', 4)
+    rng = np.random.default_rng(seed)
+    data = pair_rows(collect_rows(env, lambda o: np.where(rng.random(len(o)) < 0.5, 0, 2), 100, seed), 1)
+    config = FittedQConfig(regressor=regressor, iterations=4, trees=5, boosting_rounds=5, holdout=0.0, seed=seed)
+    result = fitted_q_iteration(data, config, 3)  # actions 0 and 2 taken, 1 never
+    inside = rng.uniform(data.observation.min(axis=0), data.observation.max(axis=0), size=(200, 2))
+    probe = np.vstack([data.observation, inside])  # the data's states and others in their box
+    values = result.q.values(probe)
+    assert np.isfinite(values).all()
+    assert (values[:, 1] < np.minimum(values[:, 0], values[:, 2])).all()
+    assert not (result.policy(probe) == 1).any()
+    rebuilt = q_function(regressor, {name: np.array(value) for name, value in result.q.state().items()})
+    np.testing.assert_allclose(rebuilt.values(probe), values, rtol=1e-12, atol=1e-12)  # saved as fitted
+
+
 def test_fitted_q_split_keeps_episodes_whole():
     data, _ = random_data('FrozenLake-v1', 8, 200)
     held = split_by_episode(data, 0.25, seed=5)

@@ -165,6 +165,9 @@ def _serve() -> None:
             answer = (True, fit_boosting(*job))
         except Exception as error:  # noqa: BLE001 - raised again in the owner, as an in-process fit would
             answer = (False, error)
-        pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
-        answers.flush()
+        try:
+            pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
+            answers.flush()
+        except BrokenPipeError:  # the owner is gone (killed, or failed): nobody to answer, nothing to flush
+            os._exit(0)
 

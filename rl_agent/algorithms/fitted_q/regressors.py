@@ -96,6 +96,9 @@ class LinearRegressor:
 
     def fit(self, target: np.ndarray) -> LinearQ:
         weights = np.column_stack([solver @ target[self.action == a] for a, solver in enumerate(self.solvers)])
+        untried = np.bincount(self.action, minlength=self.num_actions) == 0
+        weights[:, untried] = 0.0
+        weights[0, untried] = untried_value(target)  # on the constant feature: Q(s, a) the same for every s
         return LinearQ(weights, self.template.powers, self.template.standardize)
 
 
@@ -121,12 +124,29 @@ def _tree_pool(threads: int) -> ThreadPoolExecutor | None:
     return _POOLS[key]
 
 
+def untried_value(target: np.ndarray) -> float:
+    """The Q of an action the data never take: below every target by more than their range, so neither
+    the max of the backup nor the greedy choice picks it while another action has data (as the exact
+    table treats an untried (s, a)); an average of targets (a tree's leaf) never reaches it."""
+    low, high = float(target.min()), float(target.max())
+    return low - (high - low) - 1.0
+
+
 class PerAction:
     """Each action's rows of the fixed inputs, cut out once in the dtype its trees read, not every iteration."""
 
     def __init__(self, observation: np.ndarray, action: np.ndarray, num_actions: int, dtype: type) -> None:
         self.rows = [np.flatnonzero(action == a) for a in range(num_actions)]
         self.inputs = [np.ascontiguousarray(observation[rows], dtype=dtype) for rows in self.rows]
+        self.one_row = np.zeros((1, observation.shape[1]), dtype=dtype)
+
+    def part(self, action: int, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """An action's inputs and targets; for an action without rows (a scikit-learn model fitted on none
+        fails, a tree bypassing its checks predicts NaN), one row whose target is ``untried_value``."""
+        rows = self.rows[action]
+        if len(rows):
+            return self.inputs[action], np.ascontiguousarray(target[rows])
+        return self.one_row, np.array([untried_value(target)])
 
 
 def _in_row_chunks(predict: Callable[[np.ndarray], np.ndarray], pool: ThreadPoolExecutor | None, threads: int,
@@ -171,8 +191,7 @@ class ExtraTreesRegressor:
 
     def _tree(self, action: int, seed: int, target: np.ndarray):
         tree = self.tree_class(min_samples_leaf=self.config.min_samples_leaf, max_features=1.0, random_state=seed)
-        rows = self.data.rows[action]
-        return tree.fit(self.data.inputs[action], np.ascontiguousarray(target[rows]), check_input=False)
+        return tree.fit(*self.data.part(action, target), check_input=False)
 
     def fit(self, target: np.ndarray) -> ForestQ:
         jobs = [(a, int(seed)) for a, seeds in enumerate(self.seeds) for seed in seeds]
@@ -220,15 +239,13 @@ class HistBoostingRegressor:
                 'max_leaf_nodes': config.leaves, 'early_stopping': False, 'random_state': config.seed + action}
 
     def fit(self, target: np.ndarray) -> BoostedQ:
-        settings = [self._settings(a) for a in range(len(self.data.rows))]
-        targets = [target[rows] for rows in self.data.rows]
-        if self.threads > 1 and len(settings) > 1 and self.fewest_rows < OPENMP_ROWS:
+        jobs = [(self._settings(a), *self.data.part(a, target)) for a in range(len(self.data.rows))]
+        if self.threads > 1 and len(jobs) > 1 and self.fewest_rows < OPENMP_ROWS:
             # One OpenMP thread a model would leave the other cores idle: the actions' models on processes.
-            models = fit_each(list(zip(settings, self.data.inputs, targets)), self.threads)
+            models = fit_each(jobs, self.threads)
         else:
             with self._openmp(self.fewest_rows):
-                models = [self.model_class(**kwargs).fit(inputs, y)
-                          for kwargs, inputs, y in zip(settings, self.data.inputs, targets)]
+                models = [self.model_class(**kwargs).fit(inputs, y) for kwargs, inputs, y in jobs]
 
         def predict(observation: np.ndarray) -> np.ndarray:
             with self._openmp(len(observation)):
