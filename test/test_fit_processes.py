@@ -1,5 +1,5 @@
 """Boosted fits in worker processes: the same models as in this process, through a worker's death, its owner's
-exit and its owner's death, with nothing left running.
+exit and its owner's death, with nothing left running and nothing printed.
 
 The ground truth is scikit-learn's model fitted here, in this process, on the same seeded random data.
 """
@@ -90,7 +90,7 @@ if sys.argv[1] == 'wait':
 @pytest.mark.parametrize('ending', ['exit', 'SIGKILL'])
 def test_no_worker_outlives_its_owner(ending):
     owner = subprocess.Popen([sys.executable, '-c', OWNER, 'wait' if ending == 'SIGKILL' else 'exit'],
-                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pids = [int(pid) for pid in owner.stdout.readline().split()]
     assert len(pids) == 2 and all(alive(pid) for pid in pids)
     if ending == 'SIGKILL':
@@ -99,3 +99,6 @@ def test_no_worker_outlives_its_owner(ending):
     owner.stdin.close()
     owner.stdout.close()
     wait_until(lambda: not any(alive(pid) for pid in pids), 30, f'workers {pids} to exit after their owner\'s {ending}')
+    errors = owner.stderr.read()  # the workers' stderr too: they may have been starting when it ended
+    owner.stderr.close()
+    assert 'Traceback' not in errors and 'Error' not in errors, errors

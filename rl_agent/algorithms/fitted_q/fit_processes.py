@@ -153,8 +153,7 @@ def _serve() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     answers = os.fdopen(os.dup(1), 'wb')
     os.dup2(2, 1)  # anything else printed goes to stderr, not into the answers
-    answers.write(READY)
-    answers.flush()
+    _say(answers, READY)
     jobs = sys.stdin.buffer
     while True:
         try:
@@ -165,9 +164,14 @@ def _serve() -> None:
             answer = (True, fit_boosting(*job))
         except Exception as error:  # noqa: BLE001 - raised again in the owner, as an in-process fit would
             answer = (False, error)
-        try:
-            pickle.dump(answer, answers, protocol=pickle.HIGHEST_PROTOCOL)
-            answers.flush()
-        except BrokenPipeError:  # the owner is gone (killed, or failed): nobody to answer, nothing to flush
-            os._exit(0)
+        _say(answers, pickle.dumps(answer, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def _say(answers, data: bytes) -> None:
+    """Write to the owner; if it is gone (done before this worker started, killed, failed), exit quietly."""
+    try:
+        answers.write(data)
+        answers.flush()
+    except BrokenPipeError:
+        os._exit(0)  # nothing left to flush, nobody to tell
 
