@@ -118,8 +118,11 @@ def fit_each(jobs: list[tuple[dict, np.ndarray, np.ndarray]], workers: int) -> l
 
     In waves of one job a worker, each sent whole before any answer is read, so no pipe can fill both ways.
     """
-    started = _workers(min(workers, len(jobs)))
-    if not all(worker.ready() for worker in started):
+    try:
+        started = _workers(min(workers, len(jobs)))
+    except OSError:  # no interpreter to start (an embedded Python), no processes left: the fits run here
+        started = []
+    if not started or not all(worker.ready() for worker in started):
         return [fit_boosting(*job) for job in jobs]
     models: list = []
     for start in range(0, len(jobs), len(started)):
