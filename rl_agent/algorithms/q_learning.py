@@ -18,8 +18,8 @@ import numpy as np
 from msg_bridge.config import generator, option, validate
 from msg_bridge.transitions import Transitions
 
-__all__ = ['EpsilonSchedule', 'QLearningConfig', 'QLearning', 'TabularExplorer', 'epsilon_decay_option',
-           'epsilon_greedy', 'epsilon_greedy_propensity', 'linear_epsilon']
+__all__ = ['EpsilonSchedule', 'QLearningConfig', 'QLearning', 'TabularExplorer', 'by_action_propensity',
+           'epsilon_decay_option', 'epsilon_greedy', 'epsilon_greedy_propensity', 'linear_epsilon']
 
 
 def epsilon_decay_option(default: int):
@@ -46,18 +46,32 @@ class QLearningConfig(EpsilonSchedule):
         validate(self)
 
 
-def _epsilon_greedy(q_values: np.ndarray, epsilon: float, rng: np.random.Generator
+def _epsilon_greedy(by_action: np.ndarray, epsilon: float, rng: np.random.Generator
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """The actions of ``epsilon_greedy`` and the (N, A) mask of each row's best actions they were drawn among."""
-    count, num_actions = q_values.shape
-    best = q_values == q_values.max(axis=1, keepdims=True)
-    best[~best.any(axis=1), 0] = True  # a row with a NaN has no maximum: action 0 (argmax of the -1 keys)
-    # Random tie-breaking: the arg-max of random keys among the best actions.
-    keys = np.where(best, rng.random((count, num_actions)), -1.0)
-    actions = np.argmax(keys, axis=1)
+    """The actions of ``epsilon_greedy`` for (A, N) values (row a: action a's value in each of the N states), and
+    the (A, N) mask of each state's best actions they were drawn among.
+
+    Laid out by action, the reductions over the actions run along rows of N values: numpy's reduction over the
+    short last axis of (N, A) (the max, the any, the count) cost 10 to 30 us each at 1,024 envs, these 1 or 2.
+    """
+    num_actions, count = by_action.shape
+    highest = by_action.max(axis=0)
+    best = by_action == highest
+    no_maximum = np.isnan(highest)  # a column with a NaN: no value equals its max, so no best action
+    if no_maximum.any():
+        best[0, no_maximum] = True  # action 0 (the argmax of the -1 keys)
+    # Random tie-breaking: the arg-max of random keys among the best actions (drawn (N, A), as always).
+    keys = rng.random((count, num_actions))
+    actions = np.where(best.T, keys, -1.0).argmax(axis=1)
     explore = rng.random(count) < epsilon
-    actions[explore] = rng.integers(num_actions, size=int(explore.sum()))
+    actions[explore] = rng.integers(num_actions, size=int(np.count_nonzero(explore)))
     return actions, best
+
+
+def _by_action(q_values: np.ndarray) -> np.ndarray:
+    """(N, A) values as ``_epsilon_greedy`` takes them, (A, N) and contiguous (a copy: a transposed view's
+    reductions are as slow as the ones avoided)."""
+    return np.ascontiguousarray(q_values.T)
 
 
 def epsilon_greedy(q_values: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
@@ -65,7 +79,7 @@ def epsilon_greedy(q_values: np.ndarray, epsilon: float, rng: np.random.Generato
 
     :param q_values: (N, A) action values of the N current states.
     """
-    return _epsilon_greedy(q_values, epsilon, rng)[0]
+    return _epsilon_greedy(_by_action(q_values), epsilon, rng)[0]
 
 
 def epsilon_greedy_propensity(q_values: np.ndarray, epsilon: float, rng: np.random.Generator
@@ -75,10 +89,17 @@ def epsilon_greedy_propensity(q_values: np.ndarray, epsilon: float, rng: np.rand
     With B the row's best actions (ties broken uniformly, as drawn): epsilon / A + (1 - epsilon) / |B| for an
     action of B, epsilon / A for any other; epsilon 0 is the greedy policy, 1 / |B| (1 without a tie).
     """
-    actions, best = _epsilon_greedy(q_values, epsilon, rng)
-    count, num_actions = q_values.shape
-    chosen_best = best[np.arange(count), actions]
-    greedy_share = (1.0 - epsilon) / np.maximum(best.sum(axis=1), 1)
+    return by_action_propensity(_by_action(q_values), epsilon, rng)
+
+
+def by_action_propensity(by_action: np.ndarray, epsilon: float, rng: np.random.Generator
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """``epsilon_greedy_propensity`` of (A, N) contiguous values (a table's rows gathered as
+    ``table.T.take(states, axis=1)``, no transposed copy)."""
+    actions, best = _epsilon_greedy(by_action, epsilon, rng)
+    num_actions, count = by_action.shape
+    chosen_best = best[actions, np.arange(count)]
+    greedy_share = (1.0 - epsilon) / np.maximum(best.sum(axis=0), 1)
     return actions, epsilon / num_actions + np.where(chosen_best, greedy_share, 0.0)
 
 
@@ -127,8 +148,8 @@ class QLearning(TabularExplorer):
     def act_with_propensity(self, observation: np.ndarray, explore: bool = True,
                             env_index: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Epsilon-greedy actions and their probabilities (``epsilon_greedy_propensity``)."""
-        q_values = self.q_values[self.states(observation)]
-        return epsilon_greedy_propensity(q_values, self.epsilon if explore else 0.0, self.rng)
+        by_action = self.q_values.T.take(self.states(observation), axis=1)  # (A, N), contiguous
+        return by_action_propensity(by_action, self.epsilon if explore else 0.0, self.rng)
 
     def update(self, batch: Transitions) -> dict[str, float]:
         """Learn from new env moves: ``steps`` (which drives epsilon) counts them, then one TD update."""
