@@ -159,6 +159,8 @@ class TransitionBuilder:
     ignored, so no single row can stop an env's later steps from being learned.
     When ``gaps`` found every row of a message its env's next step (``StepGaps.in_order``, the usual
     message), there is no repeat and nothing went back: each row only links to its env's newest.
+    Per-env state kept elsewhere (the learner's episode statistics) may share ``slots`` and ask
+    ``slots_of`` for the slots of the last transitions, instead of looking their env indices up again.
     """
 
     def __init__(self, action_size: int = 1) -> None:
@@ -169,12 +171,20 @@ class TransitionBuilder:
         self.repeated = 0
         self.gaps = StepGaps()
         self.rewound = 0
+        self._moved: tuple[Transitions, np.ndarray | None] | None = None  # the last add's transitions, their slots
+
+    def slots_of(self, transitions: Transitions) -> np.ndarray | None:
+        """The env slot (of ``slots``) of each move of ``transitions`` when they are those the last ``add``
+        returned and of distinct envs (the usual message); None otherwise."""
+        moved = self._moved
+        return moved[1] if moved is not None and moved[0] is transitions else None
 
     def add(self, rows: np.ndarray) -> tuple[Transitions, np.ndarray]:
         """Pair new rows with the newest ones of their envs.
 
         :return: the transitions, and a mask of the rows that were new (not repeats).
         """
+        self._moved = None
         if not len(rows):
             return pair_rows(rows, self.action_size), np.zeros(0, dtype=bool)
         self.gaps.add(rows)
@@ -203,7 +213,7 @@ class TransitionBuilder:
         previous = self.last[slot]
         linked = (rows[:, EPISODE] == previous[:, EPISODE]) & (rows[:, STEP] == previous[:, STEP] + 1)
         self.last[slot] = rows
-        return _linked(previous[linked], rows[linked], self.action_size), np.ones(len(rows), dtype=bool)
+        return self._distinct(previous, rows, slot, linked), np.ones(len(rows), dtype=bool)
 
     def _add_once(self, rows: np.ndarray, slot: np.ndarray) -> tuple[Transitions, np.ndarray]:
         """Rows of distinct envs: link each to its env's newest row."""
@@ -217,5 +227,11 @@ class TransitionBuilder:
         new = ~repeat
         self.last[slot[new]] = rows[new]
         self.seen[slot] = True
-        return _linked(previous[linked], rows[linked], self.action_size), new
+        return self._distinct(previous, rows, slot, linked), new
+
+    def _distinct(self, previous: np.ndarray, rows: np.ndarray, slot: np.ndarray, linked: np.ndarray) -> Transitions:
+        """The transitions of the ``linked`` rows of distinct envs, kept with their slots for ``slots_of``."""
+        transitions = _linked(previous[linked], rows[linked], self.action_size)
+        self._moved = (transitions, slot[linked])
+        return transitions
 

@@ -1,4 +1,10 @@
-"""Episode returns, lengths and step counts, accumulated from transitions as they arrive."""
+"""Episode returns, lengths and step counts, accumulated from transitions as they arrive.
+
+Per-env sums are kept by env slot. The learner's stats share the slots of its transition pairing
+(``TransitionBuilder.slots``), which knows each move's slot already: a message's moves are then
+counted without looking their env indices up again (the moves differ from message to message as
+episodes end, so that look-up was a search each time, about 30 us at 1,024 envs).
+"""
 
 from __future__ import annotations
 
@@ -28,13 +34,24 @@ class EpisodeStats:
         self.finished = _NONE_FINISHED
         """the episodes the last ``add`` finished, one row each, in the order they ended"""
 
-    def add(self, transitions: Transitions) -> int:
-        """Count the moves and return how many episodes they finished."""
+    def share_slots(self, slots: EnvSlots) -> None:
+        """Key the per-env sums by these slots (a ``TransitionBuilder``'s), so ``add`` may be given the moves'
+        slots; only before the first move."""
+        if len(self.running):
+            raise RuntimeError('EpisodeStats.share_slots after moves were counted')
+        self.slots = slots
+
+    def add(self, transitions: Transitions, slot: np.ndarray | None = None) -> int:
+        """Count the moves and return how many episodes they finished.
+
+        :param slot: each move's env slot in ``slots``, of distinct envs (``TransitionBuilder.slots_of``);
+            None: looked up here.
+        """
         self.steps += len(transitions)
         self.finished = _NONE_FINISHED
         if not len(transitions):
             return 0
-        env, repeats = self.slots.ranked(transitions.env_index)
+        env, repeats = self.slots.ranked(transitions.env_index) if slot is None else (slot, None)
         self.running = grow_rows(self.running, len(self.slots))
         self.length = grow_rows(self.length, len(self.slots))
         ended = transitions.terminated | transitions.truncated

@@ -124,6 +124,7 @@ class LearnerSession:
         self.info = info
         self.envs.add(info)
         self.builder = TransitionBuilder(info.action_size)
+        self.stats.share_slots(self.builder.slots)
         self.log(f'{"train" if self.plan.train else "eval"}: {self.plan.algorithm} on {info.env} x{info.num_envs}')
 
     def _resume(self) -> None:
@@ -189,7 +190,7 @@ class LearnerSession:
 
     def account(self, transitions: Transitions) -> None:
         """Count the moves, log every ``log_every`` episodes, checkpoint, and stop at ``max_steps``."""
-        finished = self.stats.add(transitions)
+        finished = self.stats.add(transitions, self.builder.slots_of(transitions))
         every_log = self.plan.log_every
         if finished and self.stats.episodes // every_log != (self.stats.episodes - finished) // every_log:
             self.log_progress()

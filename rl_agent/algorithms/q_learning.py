@@ -162,11 +162,12 @@ class QLearning(TabularExplorer):
             return {}
         states = self.states(batch.observation)
         actions = batch.action[:, 0].astype(np.int64)
-        next_values = self.q_values[self.states(batch.next_observation)].max(axis=1)
+        # gathered by action, (A, N): the max over the actions runs along rows (``_epsilon_greedy`` says why)
+        next_values = self.q_values.T.take(self.states(batch.next_observation), axis=1).max(axis=0)
         target = batch.reward + self.config.gamma * np.where(batch.terminated, 0.0, next_values)
-        td_error = target - self.q_values[states, actions]
-        # the TD errors summed per (state, action) in row order, as np.add.at sums them, with their counts
         cell, shape = states * self.q_values.shape[1] + actions, self.q_values.shape
+        td_error = target - self.q_values.reshape(-1).take(cell)  # a view of the table's values: no copy
+        # the TD errors summed per (state, action) in row order, as np.add.at sums them, with their counts
         total = np.bincount(cell, weights=td_error, minlength=self.q_values.size).reshape(shape)
         count = np.bincount(cell, minlength=self.q_values.size).reshape(shape)
         visited = count > 0
