@@ -90,6 +90,15 @@ class Wire:
             raise ValueError(f'rows of shape {rows.shape} on a wire of {self.shape}')
         return self.prefix + np.ascontiguousarray(rows, dtype=np.float64).tobytes()
 
+    def encode_each(self, rows: np.ndarray) -> list[bytes]:
+        """One message per row of ``rows``, on a wire of one row: the bytes of all rows made once and cut (the
+        learner sends a metrics message per finished episode, about 56 a step message at 1,024 envs)."""
+        if self.shape[0] != 1 or rows.shape[1:] != self.shape[1:]:
+            raise ValueError(f'rows of shape {rows.shape} one by one on a wire of {self.shape}')
+        data, size = np.ascontiguousarray(rows, dtype=np.float64).tobytes(), 8 * self.shape[1]
+        prefix = self.prefix
+        return [prefix + data[at:at + size] for at in range(0, len(data), size)]
+
     def rows(self, serialized: bytes) -> np.ndarray | None:
         """The rows of a message of this layout (a copy: aligned and writable, as the codec's), or None for any
         other message."""

@@ -228,8 +228,9 @@ class LearnerNode(Node):
                 requests = self.replay.request(self.config.replay_updates) if session.training else []
                 self.pacer.send(self.wires.answer(actions), requests)
         if len(session.stats.finished):
-            for row in self.metrics.rows(session, self.drops.total()):  # one episode a message: data[2] plots each
-                self.metrics_publisher.publish(self.metrics_wire.encode(row[None]))
+            publish = self.metrics_publisher.publish
+            for message in self.metrics_wire.encode_each(self.metrics.rows(session, self.drops.total())):
+                publish(message)  # one episode a message: a plot of data[2] shows each
 
     def account(self, transitions: Transitions | None) -> None:
         """The session's count of the new transitions of a step answered (None: a step sent again, none)."""

@@ -11,10 +11,18 @@ import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
 
-from msg_bridge.codec import ActionBatch, StepBatch, accept_actions, accept_steps, encode_action, encode_step
+from msg_bridge.codec import (
+    ActionBatch,
+    StepBatch,
+    accept_actions,
+    accept_steps,
+    encode_action,
+    encode_metrics,
+    encode_step,
+)
 from msg_bridge.contract import EnvInfo
 from msg_bridge.errors import InvalidMessage
-from msg_bridge.wire import Wires, accept_action_bytes, accept_step_bytes, action_wire, step_wire
+from msg_bridge.wire import Wires, accept_action_bytes, accept_step_bytes, action_wire, metrics_wire, step_wire
 
 FIELDS = ('env_index', 'episode', 'step', 'reward', 'terminated', 'truncated', 'action', 'observation')
 
@@ -113,6 +121,23 @@ def test_the_wire_refuses_rows_of_another_shape():
     width = wire.shape[1]  # the step columns, action[1] and obs[4]
     with pytest.raises(ValueError, match=rf'rows of shape \(2, {width}\) on a wire of \(3, {width}\)'):
         wire.encode(np.zeros((2, width)))
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_metrics_rows_one_by_one_are_the_bytes_rclpy_serializes_of_each_row(seed):
+    """``encode_each``: message i is the middleware's bytes of the codec's metrics message of row i alone."""
+    wire = metrics_wire()
+    rows = np.random.default_rng(seed).normal(size=(1 + seed * 7, wire.shape[1]))
+    rows[0, -1] = np.nan
+    messages = wire.encode_each(rows)
+    assert len(messages) == len(rows)
+    for message, row in zip(messages, rows):
+        expected = serialize_message(encode_metrics(row[None]))
+        assert message[-8 * len(row):] == expected[-8 * len(row):] and len(message) == len(expected)
+        assert wire.rows(message).tobytes() == row.tobytes()
+    assert wire.encode_each(rows[:0]) == []
+    with pytest.raises(ValueError, match=r'rows of shape \(2, 3\) one by one on a wire of \(1, 10\)'):
+        wire.encode_each(np.zeros((2, 3)))
 
 
 def test_the_wires_of_several_env_nodes_find_a_step_by_its_size_and_an_answer_by_its_shape():
