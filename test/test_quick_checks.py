@@ -16,7 +16,7 @@ import pytest
 from step_rows import step_row, step_rows
 from test_codec_properties import Problem, action_rules_broken, step_rules_broken
 
-from msg_bridge.contract import EnvInfo
+from msg_bridge.contract import EnvInfo, EnvRanges
 from msg_bridge.contract.quick_checks import actions_clean, steps_clean
 
 NAN, INF = float('nan'), float('inf')
@@ -67,6 +67,30 @@ def test_the_quick_step_check_passes_only_messages_without_a_fault(info):
             judged += 1
             assert not steps_clean(bad, info.action_size, info, None), bad
     assert judged > 100
+
+
+@pytest.mark.parametrize('others', [[], [(100, 104)], [(0, 1), (9, 12)]], ids=['one', 'two', 'three'])
+def test_the_quick_step_check_of_a_learners_env_ranges_passes_only_indices_inside_one(others):
+    """With the ranges a learner accepts (one range in the bounds, several looked up): every env index near
+    or inside a range, and the junk, in each row."""
+    envs = EnvRanges()
+    envs.add(DISCRETE)
+    for first, limit in others:
+        envs.add(EnvInfo(env='FrozenLake-v1', num_envs=limit - first, observation_size=1, first_env_index=first,
+                         num_actions=4, num_states=16))
+    ranges = envs.ranges
+    known = Problem(1, 1, DISCRETE, envs, ranges)
+    rows = good_steps(DISCRETE)
+    assert steps_clean(rows, 1, DISCRETE, envs)
+    judged = 0
+    for row, value in itertools.product(range(len(rows)), [*JUNK, 1.0, 6.0, 7.0, 8.0, 9.0, 11.0, 12.0, 99.0, 100.0,
+                                                           103.0, 104.0, 0.0]):
+        bad = rows.copy()
+        bad[row, 0] = value
+        broken = any(step_rules_broken(each, known, 1) for each in bad)
+        judged += broken
+        assert steps_clean(bad, 1, DISCRETE, envs) is not broken, (bad, ranges)
+    assert judged > 40
 
 
 @pytest.mark.parametrize('trailing', [(0.25, 0.1), (NAN, NAN), (1.0, 0.0)])

@@ -32,48 +32,75 @@ PROBABILITY_SLACK = 1e-9
 LARGEST = float(np.finfo(np.float64).max)
 """The bound of a column that takes any finite number: infinity is past it, and NaN fails every comparison."""
 
+MAX_TILED = 1 << 16
+"""Values of a message (rows times columns) up to which its bounds are kept tiled to its shape (512 kB an array):
+compared with a (width,) row of bounds, numpy runs an inner loop of ``width`` values per row, about five times
+slower at 1,024 FrozenLake rows than one pass over two arrays of the same shape."""
+TILED_KEPT = 8
+"""Tiled bounds kept at most (a node hears few layouts), so a stream of odd row counts holds 16 MB at most."""
+
 _BOUNDS: dict[tuple, tuple[np.ndarray, ...]] = {}
+_TILED: dict[tuple, tuple[np.ndarray, ...]] = {}
 
 
-def _cached(key: tuple, build) -> tuple[np.ndarray, ...]:
+def _cached(key: tuple, build, count: int) -> tuple[np.ndarray, ...]:
+    """The bounds of ``key`` (per column, as ``build`` makes them) tiled to ``count`` rows when small enough."""
+    tiled = _TILED.get((key, count))
+    if tiled is not None:
+        return tiled
     bounds = _BOUNDS.get(key)
     if bounds is None:
         if len(_BOUNDS) >= 64:  # a node hears few layouts; never let them pile up
             _BOUNDS.clear()
         bounds = _BOUNDS[key] = build()
-    return bounds
+    if count * len(bounds[0]) > MAX_TILED:
+        return bounds
+    if len(_TILED) >= TILED_KEPT:
+        _TILED.clear()
+    tiled = _TILED[(key, count)] = tuple(np.tile(bound, (count, 1)) for bound in bounds)
+    return tiled
 
 
 def steps_clean(rows: np.ndarray, action_size: int, info: EnvInfo | None, envs: EnvRanges | None) -> bool:
     """Whether every step row is good (``validators.step_faults`` finds none), for a discrete-action env.
 
-    Every value against its column's bounds and, where the column holds integers, its floor, elementwise;
-    a reset row's NaN action is checked on its own.
+    Every value against its column's bounds and, where the column holds integers, its floor, elementwise
+    and in place (no temporaries of the rows' size but two); a reset row's NaN action is checked on its own.
+    The env indices of one accepted range are in the bounds; of several, each row is looked up.
     """
     if info is None or info.num_actions is None or not len(rows):
         return False
-    if envs is not None and not envs.contains(rows[:, ENV_INDEX]).all():
+    span = (info.first_env_index, info.env_limit) if envs is None else (
+        envs.ranges[0] if len(envs.ranges) == 1 else None)
+    if span is None and not envs.contains(rows[:, ENV_INDEX]).all():
         return False
-    above, below, real = _cached(('step', info.first_env_index, info.env_limit, info.num_actions, info.num_states,
-                                  action_size, rows.shape[1], envs is None),
-                                 lambda: _step_bounds(info, action_size, rows.shape[1], envs is None))
-    good = (rows > above) & (rows < below) & ((rows == np.floor(rows)) | real)
+    above, below, real = _cached(('step', span, info.num_actions, info.num_states, action_size, rows.shape[1]),
+                                 lambda: _step_bounds(info, action_size, rows.shape[1], span), len(rows))
+    good = rows > above
+    good &= rows < below
+    whole = np.equal(rows, np.floor(rows))
+    whole |= real
+    good &= whole
     first, action = rows[:, STEP] == 0, slice(ACTION, ACTION + action_size)
     if first.any():
-        if not (np.isnan(rows[first, action]).all() and not rows[first, REWARD:TRUNCATED + 1].any()):
+        resets = rows.compress(first, axis=0)
+        if not (np.isnan(resets[:, action]).all() and not resets[:, REWARD:TRUNCATED + 1].any()):
             return False
-        good[first, action] = True
+        good[:, action] |= first[:, None]
     return bool(good.all())
 
 
-def _step_bounds(info: EnvInfo, action_size: int, width: int, own_range: bool) -> tuple[np.ndarray, ...]:
+def _step_bounds(info: EnvInfo, action_size: int, width: int, span: tuple[int, int] | None
+                 ) -> tuple[np.ndarray, ...]:
     """Per column of a step row: what every value must be above and below, and which columns need no integer.
 
     NaN fails both comparisons and infinity one of them, so these bounds also say "finite".
+
+    :param span: the one range of env indices accepted, if one.
     """
     above, below, real = np.full(width, -1.0), np.full(width, float(MAX_EXACT_ID)), np.zeros(width, dtype=bool)
-    if own_range:
-        above[ENV_INDEX], below[ENV_INDEX] = info.first_env_index - 1, info.env_limit
+    if span is not None:
+        above[ENV_INDEX], below[ENV_INDEX] = span[0] - 1, span[1]
     above[REWARD], below[REWARD], real[REWARD] = -np.inf, np.inf, True
     below[TERMINATED:TRUNCATED + 1] = 2
     below[ACTION:ACTION + action_size] = info.num_actions
@@ -96,8 +123,12 @@ def actions_clean(rows: np.ndarray, info: EnvInfo | None) -> bool:
         return False  # no action column: the codec's layout check refuses it
     lowest, highest, real, unknown = _cached(
         ('action', info.num_actions, tuple(info.action_low or ()), tuple(info.action_high or ()), rows.shape[1]),
-        lambda: _action_bounds(info, rows.shape[1]))
-    good = (rows >= lowest) & (rows <= highest) & ((rows == np.floor(rows)) | real)  # NaN fails, infinity too
+        lambda: _action_bounds(info, rows.shape[1]), len(rows))
+    good = rows >= lowest  # NaN fails, infinity too; in place, as in steps_clean
+    good &= rows <= highest
+    whole = np.equal(rows, np.floor(rows))
+    whole |= real
+    good &= whole
     return bool(good.all() or (good | unknown & np.isnan(rows)).all())
 
 
