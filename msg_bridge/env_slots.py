@@ -9,7 +9,9 @@ free slot: memory grows with the envs actually seen, never with the value
 of an index, and the same env finds the same row in ``act`` and ``update``
 whatever the row order of a batch. An env node sends the same env indices in every message, so the
 slots (and which rows share an env) of the last few index arrays are kept: a step of one env then costs
-a dictionary look-up instead of a search, which matters on the learner's every message.
+a dictionary look-up instead of a search, which matters on the learner's every message. So is whether the
+slots are a run (one node's envs, in order: slots k .. k + N - 1), so that per-env state may be written
+through a slice: an assignment through an index array of 1,024 rows costs about nine times a slice's.
 No ROS import here.
 """
 
@@ -32,7 +34,7 @@ class EnvSlots:
         self.env_index = np.empty(0, dtype=np.int64)
         self._sorted = np.empty(0, dtype=np.int64)
         self._slot_of_sorted = np.empty(0, dtype=np.int64)
-        self._remembered: dict[tuple[str, bytes], list] = {}  # index array -> [slots (read-only), rank]
+        self._remembered: dict[tuple[str, bytes], list] = {}  # index array -> [slots (read-only), rank, place]
         if env_index is not None:
             self._assign(np.asarray(env_index).astype(np.int64))
 
@@ -53,12 +55,17 @@ class EnvSlots:
 
     def ranked(self, env_index: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """``lookup`` and the ``occurrence`` of its slots, None when every row is of another env."""
+        return self.placed(env_index)[:2]
+
+    def placed(self, env_index: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, slice | np.ndarray]:
+        """``ranked`` and where to write the rows' per-env state: a slice when the slots are a run in order,
+        else the slots. For assignments only: reading through a slice gives a view, not a copy."""
         entry = self._remember(env_index, 0)
         if entry[1] is _UNRANKED:
             slots = entry[0]
             distinct = not len(slots) or np.bincount(slots).max() == 1  # a count, cheaper than the sort
             entry[1] = None if distinct else occurrence(slots)
-        return entry[0], entry[1]
+        return entry[0], entry[1], entry[2]
 
     def _remember(self, env_index: np.ndarray | None, rows: int) -> list:
         """The slots of these indices (a slot, once given, never changes, so kept answers stay true)."""
@@ -70,7 +77,7 @@ class EnvSlots:
                 self._remembered.clear()
             slots = self._search(keys.astype(np.int64))
             slots.flags.writeable = False
-            entry = self._remembered[name] = [slots, _UNRANKED]
+            entry = self._remembered[name] = [slots, _UNRANKED, _place(slots)]
         return entry
 
     def _search(self, keys: np.ndarray) -> np.ndarray:
@@ -85,6 +92,13 @@ class EnvSlots:
         found = position < len(self._sorted)
         found[found] = self._sorted[position[found]] == keys[found]
         return np.where(found, position, 0), found
+
+
+def _place(slots: np.ndarray) -> slice | np.ndarray:
+    """The slice of ``slots`` when they run k, k + 1, ... in order, else the slots."""
+    if len(slots) and slots[-1] - slots[0] == len(slots) - 1 and (np.diff(slots) == 1).all():
+        return slice(int(slots[0]), int(slots[-1]) + 1)
+    return slots
 
 
 def grow_rows(array: np.ndarray, rows: int, fill: np.ndarray | float = 0.0) -> np.ndarray:

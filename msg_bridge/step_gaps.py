@@ -82,14 +82,14 @@ class StepGaps:
             rows, tracked = rows[known], bool(known.all())
         if not len(rows):
             return 0
-        slot, rank = self.slots.ranked(rows[:, ENV_INDEX])
+        slot, rank, place = self.slots.placed(rows[:, ENV_INDEX])
         self.last = grow_rows(self.last, len(self.slots))
         self.seen = grow_rows(self.seen, len(self.slots), False)
         self.next = grow_rows(self.next, len(self.slots))
-        if rank is None and self.seen[slot].all() and (rows[:, EPISODE:STEP + 1] == self.next[slot]).all():
+        if rank is None and self.seen[slot].all() and (rows[:, EPISODE:STEP + 1] == self.next.take(slot, 0)).all():
             self.in_order = tracked  # the usual message: every row its env's next step, nothing to count
             self.messages += 1
-            self._keep(rows, slot)
+            self._keep(rows, place)  # a slice for one node's envs: written at a copy's cost
             return 0
         if rank is None:  # one row per env
             found = self._add_once(rows, slot)
@@ -121,7 +121,7 @@ class StepGaps:
         self._keep(rows[~repeat], slot[~repeat])  # a repeat was seen: its env's newest row stays
         return int(missing.sum())
 
-    def _keep(self, rows: np.ndarray, slot: np.ndarray) -> None:
+    def _keep(self, rows: np.ndarray, slot: np.ndarray | slice) -> None:
         """Make rows of distinct envs their envs' newest, of the current message, and the next step expected."""
         ids = rows[:, EPISODE:STEP + 1]
         ended = (rows[:, TERMINATED] == 1.0) | (rows[:, TRUNCATED] == 1.0)

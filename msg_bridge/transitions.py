@@ -188,10 +188,10 @@ class TransitionBuilder:
         if not len(rows):
             return pair_rows(rows, self.action_size), np.zeros(0, dtype=bool)
         self.gaps.add(rows)
-        slot, rank = self.slots.ranked(rows[:, ENV_INDEX])
+        slot, rank, place = self.slots.placed(rows[:, ENV_INDEX])
         self._grow(len(self.slots), rows.shape[1])
         if rank is None and self.gaps.in_order:
-            return self._add_next(rows, slot)
+            return self._add_next(rows, slot, place)
         if rank is None:
             return self._add_once(rows, slot)
         new = np.zeros(len(rows), dtype=bool)
@@ -208,16 +208,21 @@ class TransitionBuilder:
         self.last = grow_rows(self.last, count)
         self.seen = grow_rows(self.seen, count, False)
 
-    def _add_next(self, rows: np.ndarray, slot: np.ndarray) -> tuple[Transitions, np.ndarray]:
-        """Rows of distinct envs, each its env's next step after a row seen: ``_add_once`` less what cannot be."""
-        previous = self.last[slot]
+    def _add_next(self, rows: np.ndarray, slot: np.ndarray, place: slice | np.ndarray
+                  ) -> tuple[Transitions, np.ndarray]:
+        """Rows of distinct envs, each its env's next step after a row seen: ``_add_once`` less what cannot be.
+
+        Rows are read by ``take`` and ``compress`` and written through ``place`` (``EnvSlots.placed``): numpy's
+        indexing of 2-D arrays by an index array or a mask costs 3 to 6 times these at 1,024 envs.
+        """
+        previous = self.last.take(slot, axis=0)
         linked = (rows[:, EPISODE] == previous[:, EPISODE]) & (rows[:, STEP] == previous[:, STEP] + 1)
-        self.last[slot] = rows
+        self.last[place] = rows
         return self._distinct(previous, rows, slot, linked), np.ones(len(rows), dtype=bool)
 
     def _add_once(self, rows: np.ndarray, slot: np.ndarray) -> tuple[Transitions, np.ndarray]:
         """Rows of distinct envs: link each to its env's newest row."""
-        previous, seen = self.last[slot], self.seen[slot]
+        previous, seen = self.last.take(slot, axis=0), self.seen[slot]
         same_episode = rows[:, EPISODE] == previous[:, EPISODE]
         repeat = seen & same_episode & (rows[:, STEP] == previous[:, STEP])
         newer = (rows[:, EPISODE] > previous[:, EPISODE]) | same_episode & (rows[:, STEP] > previous[:, STEP])
@@ -231,7 +236,7 @@ class TransitionBuilder:
 
     def _distinct(self, previous: np.ndarray, rows: np.ndarray, slot: np.ndarray, linked: np.ndarray) -> Transitions:
         """The transitions of the ``linked`` rows of distinct envs, kept with their slots for ``slots_of``."""
-        transitions = _linked(previous[linked], rows[linked], self.action_size)
-        self._moved = (transitions, slot[linked])
+        transitions = _linked(previous.compress(linked, axis=0), rows.compress(linked, axis=0), self.action_size)
+        self._moved = (transitions, slot.compress(linked))
         return transitions
 
