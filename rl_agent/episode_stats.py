@@ -60,21 +60,23 @@ class EpisodeStats:
             self.running[env] += transitions.reward
             self.length[env] += 1
             if finished:
-                self._finish(env[ended], transitions.select(ended))
+                self._finish(env[ended], transitions.env_index[ended], transitions.episode[ended])
         else:  # several moves of one env in a batch: take them in order
             for row in range(len(env)):
                 self.running[env[row]] += transitions.reward[row]
                 self.length[env[row]] += 1
                 if ended[row]:
-                    self._finish(env[row:row + 1], transitions.select(slice(row, row + 1)))
+                    self._finish(env[row:row + 1], transitions.env_index[row:row + 1], transitions.episode[row:row + 1])
         self.episodes += finished
         return finished
 
-    def _finish(self, slots: np.ndarray, last: Transitions) -> None:
-        """Close the episodes of these env slots, whose last moves are ``last``."""
-        rows = np.column_stack([last.env_index, last.episode, self.running[slots], self.length[slots]])
-        self.finished = np.concatenate([self.finished, rows.astype(np.float64)])
-        self.recent.extend(self.running[slots].tolist())
+    def _finish(self, slots: np.ndarray, env_index: np.ndarray, episode: np.ndarray) -> None:
+        """Close the episodes of these env slots, the ones their last moves name."""
+        rows = np.empty((len(slots), len(FINISHED_COLUMNS)))
+        returns = self.running[slots]
+        rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3] = env_index, episode, returns, self.length[slots]
+        self.finished = rows if not len(self.finished) else np.concatenate([self.finished, rows])
+        self.recent.extend(returns.tolist())
         self.running[slots] = 0.0
         self.length[slots] = 0.0
 

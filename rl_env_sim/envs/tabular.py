@@ -78,10 +78,12 @@ class TabularEnv(BatchEnv):
         self.num_states = model.num_states
         cumulative = np.cumsum(model.probability, axis=2)
         cumulative[..., -1] = 1.0
-        # Each (s, a)'s outcomes as one row of flat tables: a step gathers rows with one take each, which
-        # numpy does several times faster than indexing the (S, A, M) arrays by a tuple.
+        # Each (s, a)'s outcomes as one column of flat tables: a step gathers columns with one take each, which
+        # numpy does several times faster than indexing the (S, A, M) arrays by a tuple. Laid out by outcome,
+        # (M, S * A), the count over a step's M outcomes runs along rows of N values, not over a short last
+        # axis of N rows (4x faster at 1,024 envs).
         self._width = cumulative.shape[2]
-        self._cumulative = cumulative.reshape(-1, self._width)
+        self._cumulative = np.ascontiguousarray(cumulative.reshape(-1, self._width).T)
         self._next_state, self._reward = model.next_state.ravel(), model.reward.ravel().astype(np.float64)
         self._terminated = model.terminated.ravel()
         self.state = np.zeros(num_envs, dtype=np.int64)
@@ -102,7 +104,7 @@ class TabularEnv(BatchEnv):
             raise ValueError(f'{self.name}: action {bad.item()!r} is not in [0, {self.num_actions})')
         pair = self.state * self.num_actions + actions  # the (s, a) row
         draw = self.np_random.random(self.num_envs)
-        outcome = np.count_nonzero(draw[:, None] >= self._cumulative.take(pair, axis=0), axis=1)
+        outcome = np.count_nonzero(draw >= self._cumulative.take(pair, axis=1), axis=0)
         index = pair * self._width + np.minimum(outcome, self._width - 1)
         self.state = self._next_state.take(index)
         return StepResult(
