@@ -166,13 +166,17 @@ class QLearning(TabularExplorer):
         next_values = self.q_values.T.take(self.states(batch.next_observation), axis=1).max(axis=0)
         target = batch.reward + self.config.gamma * np.where(batch.terminated, 0.0, next_values)
         cell, shape = states * self.q_values.shape[1] + actions, self.q_values.shape
-        td_error = target - self.q_values.reshape(-1).take(cell)  # a view of the table's values: no copy
+        td_error = target - self.q_values.reshape(-1).take(cell)
+        loss = {'losses/td_loss': float((td_error**2).sum() / len(td_error)), 'charts/epsilon': self.epsilon}
+        if len(cell) == 1 and self.q_values.flags.c_contiguous:  # one env's move: its cell, as below, in 3 calls
+            self.q_values.reshape(-1)[cell] += self.config.alpha * (0.0 + td_error)  # 0.0 + : bincount's sum's -0.0
+            return loss
         # the TD errors summed per (state, action) in row order, as np.add.at sums them, with their counts
         total = np.bincount(cell, weights=td_error, minlength=self.q_values.size).reshape(shape)
         count = np.bincount(cell, minlength=self.q_values.size).reshape(shape)
         visited = count > 0
         self.q_values[visited] += self.config.alpha * total[visited] / count[visited]
-        return {'losses/td_loss': float((td_error**2).sum() / len(td_error)), 'charts/epsilon': self.epsilon}
+        return loss
 
     def state(self) -> dict[str, np.ndarray]:
         return {'q_values': self.q_values}
