@@ -8,8 +8,10 @@ it publishes is read back (``accept_actions``) and offered to the env session, s
 one with DDS taken out. Timed per message: ``on_step`` (reading, checks, pairing, learning, acting,
 the answer's bytes and their publish with no subscriber, metrics) and the one read of ``finished``
 the spin loop makes. It prints the microseconds a message and an env step, and a hash of the Q table
-with the counts, which stay the same for a seed whatever is made faster. The node publishes on a DDS
-domain of its own, heard by nobody. Not a test; writes bench/results/learner_step.json.
+with the counts, which stay the same for a seed whatever is made faster. The env's side is timed too
+(``env_us_per_message``): what env_sim's Python does per message, the step message's bytes, the
+answer read from its bytes (``accept_action_bytes``, as env_sim reads it) and the env session's step.
+The node publishes on a DDS domain of its own, heard by nobody. Not a test; writes bench/results/learner_step.json.
 """
 
 from __future__ import annotations
@@ -42,11 +44,8 @@ class Tap:
 
 
 def run(num_envs: int, messages: int, seed: int) -> dict:
-    from rclpy.serialization import deserialize_message
-    from std_msgs.msg import Float64MultiArray
-
     from msg_bridge.codec import accept_actions, encode_env_info
-    from msg_bridge.wire import step_wire
+    from msg_bridge.wire import accept_action_bytes, action_wire, step_wire
     from rl_agent.learner_node import LearnerNode
     from rl_env_sim.envs import make_env
     from rl_env_sim.session import EnvSession, describe_env
@@ -56,19 +55,26 @@ def run(num_envs: int, messages: int, seed: int) -> dict:
     session, info = EnvSession(env, seed), describe_env(env, seed=seed)
     node.on_env_info(encode_env_info(info))
     tap = node.action_publisher = Tap(node.action_publisher)
-    wire, batch, spent = step_wire(info), session.reset(), 0.0
+    wire, answers, batch = step_wire(info), action_wire(info), session.reset()
+    spent = env_spent = 0.0
     for _ in range(messages):
-        serialized = wire.encode(batch.to_rows())
         start = time.perf_counter()
+        serialized = wire.encode(batch.to_rows())
+        learner_start = time.perf_counter()
         node.on_step(serialized)
         node.finished  # noqa: B018 (run_node reads it before every callback)
-        spent += time.perf_counter() - start
-        answer = tap.last if not isinstance(tap.last, bytes) else deserialize_message(tap.last, Float64MultiArray)
-        batch = session.offer(accept_actions(answer, info)[0])
+        env_start = time.perf_counter()
+        answer = tap.last
+        actions = (accept_action_bytes(answer, answers, info) if isinstance(answer, bytes)
+                   else accept_actions(answer, info))[0]
+        batch = session.offer(actions)
+        spent += env_start - learner_start
+        env_spent += learner_start - start + time.perf_counter() - env_start
     stats = node.session.stats
     node.destroy_node()
     return {'num_envs': num_envs, 'messages': messages, 'us_per_message': round(1e6 * spent / messages, 1),
             'us_per_env_step': round(1e6 * spent / messages / num_envs, 3),
+            'env_us_per_message': round(1e6 * env_spent / messages, 1),
             'q_sha256': hashlib.sha256(node.session.agent.q_values.tobytes()).hexdigest()[:16],
             'env_steps': stats.steps, 'episodes': stats.episodes}
 
@@ -89,7 +95,8 @@ def main() -> int:
         row = run(num_envs, MESSAGES.get(num_envs, max(300, 300_000 // num_envs)), options.seed)
         results.append(row)
         print(f'num_envs {num_envs:>5}: {row["us_per_message"]:>8.1f} us a message, {row["us_per_env_step"]:.3f} us '
-              f'an env step; Q {row["q_sha256"]}, {row["env_steps"]} steps, {row["episodes"]} episodes', flush=True)
+              f'an env step (env side {row["env_us_per_message"]:.1f} us); Q {row["q_sha256"]}, {row["env_steps"]} '
+              f'steps, {row["episodes"]} episodes', flush=True)
     rclpy.try_shutdown()
     options.out.mkdir(parents=True, exist_ok=True)
     report = {'benchmark': 'learner_step', 'env': 'FrozenLake-v1', 'algorithm': 'q_learning', 'seed': options.seed,
