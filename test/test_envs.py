@@ -271,3 +271,23 @@ def test_a_tabular_env_refuses_an_action_outside_its_actions_naming_it(bad):
         env.step(np.array([1.0, bad, 2.0]))
     assert np.array_equal(env.state, before)  # nothing stepped
     env.step(np.array([0, 3, 2]))  # the env goes on
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_tabular_start_states_are_the_draws_of_generator_choice(seed):
+    """The ground truth: ``Generator.choice(p=initial)`` of a generator of the same seed, row counts 1 to 300."""
+    from rl_env_sim.envs.tabular import TabularEnv, TabularModel
+
+    initial = np.array([0.1, 0.2, 0.0, 0.3, 0.4])
+    outcomes = [[[(1.0, state, 0.0, False)]] for state in range(len(initial))]
+    env = TabularEnv(TabularModel.from_outcomes(outcomes, initial), num_envs=300, max_episode_steps=None,
+                     name='five')
+    env.reset(seed=seed)
+    expected = np.random.default_rng(seed)
+    assert env.state.tolist() == expected.choice(len(initial), size=300, p=initial).tolist()
+    for count in (1, 7, 300):
+        env._reset_rows(np.arange(count))
+        assert env.state[:count].tolist() == expected.choice(len(initial), size=count, p=initial).tolist()
+    with pytest.raises(ValueError, match='(?i)probabilities'):  # choice's own refusal, at construction
+        TabularEnv(TabularModel.from_outcomes(outcomes, initial - 0.05), num_envs=1, max_episode_steps=None,
+                   name='five')

@@ -87,21 +87,33 @@ class TabularEnv(BatchEnv):
         self._next_state, self._reward = model.next_state.ravel(), model.reward.ravel().astype(np.float64)
         self._terminated = model.terminated.ravel()
         self.state = np.zeros(num_envs, dtype=np.int64)
+        # Start states drawn as Generator.choice(p=initial) draws them, its algorithm (the cumulative sum over
+        # its last value, searched on the right for uniform draws; test_envs holds them equal) without its
+        # checks of p at every reset, 7 of its 8.6 us a call: they run here, once.
+        np.random.default_rng(0).choice(model.num_states, p=model.initial)
+        self._initial_cdf = np.cumsum(model.initial)
+        self._initial_cdf /= self._initial_cdf[-1]
 
     def _reset_rows(self, rows: np.ndarray) -> None:
-        self.state[rows] = self.np_random.choice(self.num_states, size=len(rows), p=self.model.initial)
+        self.state[rows] = self._initial_cdf.searchsorted(self.np_random.random(len(rows)), side='right')
 
     def _observe(self) -> np.ndarray:
         return self.state.astype(np.float64)[:, None]
 
+    def _refuse(self, given: np.ndarray) -> None:
+        """:raises ValueError: naming the first action that is not one of the env's, as given."""
+        with np.errstate(invalid='ignore'):  # NaN and the huge cast to some integer; refused below by value
+            actions = given.astype(np.int64)
+        bad = given[(actions < 0) | (actions >= self.num_actions) | ~np.isfinite(given)][0]
+        raise ValueError(f'{self.name}: action {bad.item()!r} is not in [0, {self.num_actions})')
+
     def _transition(self, actions: np.ndarray, active: np.ndarray) -> StepResult:
         # Ended rows step too (it is cheaper than masking); the base ignores them.
         given = np.asarray(actions).reshape(-1)
-        with np.errstate(invalid='ignore'):  # NaN and the huge cast to some integer; refused below by value
-            actions = given.astype(np.int64)
-        if actions.min() < 0 or actions.max() >= self.num_actions:  # it would step another (s, a) row
-            bad = given[(actions < 0) | (actions >= self.num_actions)][0]
-            raise ValueError(f'{self.name}: action {bad.item()!r} is not in [0, {self.num_actions})')
+        if given.min() > -1 and given.max() < self.num_actions:  # cast toward zero, each is in [0, num_actions)
+            actions = given.astype(np.int64)  # no NaN nor infinity: nothing for numpy to warn of
+        else:
+            self._refuse(given)
         pair = self.state * self.num_actions + actions  # the (s, a) row
         draw = self.np_random.random(self.num_envs)
         outcome = np.count_nonzero(draw >= self._cumulative.take(pair, axis=1), axis=0)
