@@ -22,6 +22,7 @@ from __future__ import annotations
 import struct
 
 import numpy as np
+from rclpy.publisher import Publisher
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Float64MultiArray
 
@@ -53,7 +54,7 @@ from msg_bridge.contract import (
 from msg_bridge.errors import InvalidMessage
 
 __all__ = ['Wire', 'Wires', 'step_wire', 'action_wire', 'metrics_wire', 'accept_step_bytes', 'accept_action_bytes',
-           'MAX_WIRE_VALUES']
+           'publish_all', 'MAX_WIRE_VALUES']
 
 MAX_WIRE_VALUES = 1 << 18
 """Values in a step message (rows times columns) up to which ``Wires`` builds an env node's wires (2 MB, about a
@@ -169,6 +170,16 @@ class Wires:
         rows = action_rows(batch)
         wire = self.actions.get(rows.shape)
         return action_message(rows) if wire is None else wire.encode(rows)
+
+
+def publish_all(publisher: Publisher, messages: list[bytes]) -> None:
+    """Publish serialized messages in order, the publisher's handle held once for them all: ``Publisher.publish``
+    takes it and checks the message's type for each, half of its 1.1 us (the learner's metrics messages, one per
+    finished episode, are about 56 a step message at 1,024 envs)."""
+    handle = publisher.handle
+    with handle:
+        for message in messages:
+            handle.publish_raw(message)
 
 
 def _message(serialized: bytes, what: str) -> Float64MultiArray:

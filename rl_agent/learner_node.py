@@ -59,7 +59,7 @@ from msg_bridge.topics import (
     stream_qos,
 )
 from msg_bridge.transitions import Transitions
-from msg_bridge.wire import Wires, accept_step_bytes, metrics_wire
+from msg_bridge.wire import Wires, accept_step_bytes, metrics_wire, publish_all
 from rl_agent.algorithms import ALGORITHMS, ReplayLearner, algorithm_entry
 from rl_agent.learner_session import LearnerSession, SessionPlan
 from rl_agent.metrics import MetricsLog
@@ -227,10 +227,9 @@ class LearnerNode(Node):
             else:
                 requests = self.replay.request(self.config.replay_updates) if session.training else []
                 self.pacer.send(self.wires.answer(actions), requests)
-        if len(session.stats.finished):
-            publish = self.metrics_publisher.publish
-            for message in self.metrics_wire.encode_each(self.metrics.rows(session, self.drops.total())):
-                publish(message)  # one episode a message: a plot of data[2] shows each
+        if len(session.stats.finished):  # one episode a message: a plot of data[2] shows each
+            rows = self.metrics.rows(session, self.drops.total())
+            publish_all(self.metrics_publisher, self.metrics_wire.encode_each(rows))
 
     def account(self, transitions: Transitions | None) -> None:
         """The session's count of the new transitions of a step answered (None: a step sent again, none)."""
