@@ -59,8 +59,9 @@ class MetricsLog:
         finished = session.stats.take_finished()
         if not len(finished):
             return np.empty((0, len(METRICS_COLUMNS)))
-        counters = np.array([self._counter(session, name, dropped) for name in _COUNTERS])
-        rows = np.column_stack([finished, np.broadcast_to(counters, (len(finished), len(counters)))])
+        rows = np.empty((len(finished), len(METRICS_COLUMNS)))
+        rows[:, :len(FINISHED_COLUMNS)] = finished
+        rows[:, len(FINISHED_COLUMNS):] = [self._counter(session, name, dropped) for name in _COUNTERS]
         if self.writer is not None:
             self._write(rows, session)
         self.episodes += len(rows)
