@@ -123,10 +123,18 @@ class EnvSession:
         return self._advance()
 
     def _answers_every_env(self, actions: ActionBatch) -> bool:
-        """One row per env, in env order, each answering its env's current step, none answered before."""
-        return (len(actions) == self.env.num_envs and not self.has_action.any()
-                and np.array_equal(actions.env_index, self.env_index) and np.array_equal(actions.step, self.step)
-                and np.array_equal(actions.episode, self.episode))
+        """One row per env, in env order, each answering its env's current step, none answered before.
+
+        The ids are compared as bytes, a fifth of ``np.array_equal``'s time; ids of another dtype than the
+        session's int64 (a caller's own batch) are compared as values.
+        """
+        if len(actions) != self.env.num_envs or self.has_action.any():
+            return False
+        ids = (actions.env_index, actions.step, actions.episode)
+        own = (self.env_index, self.step, self.episode)
+        if all(isinstance(given, np.ndarray) and given.dtype == np.int64 for given in ids):
+            return all(given.tobytes() == mine.tobytes() for given, mine in zip(ids, own))
+        return all(np.array_equal(given, mine) for given, mine in zip(ids, own))
 
     def _clipped(self, taken: np.ndarray) -> np.ndarray:
         """Continuous actions clipped into the box (counted) with ``clip_actions``; else as given."""
