@@ -143,3 +143,22 @@ def test_config_validation_names_the_field():
 
     with pytest.raises(ConfigError, match="Choice.mode = 'c': must be one of a, b"):
         Choice(mode='c')
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_one_states_epsilon_greedy_is_the_rows_one_draw_for_draw(seed):
+    """The one-env path (Python floats) against the batched numpy one, the ground truth: the same actions,
+    propensities and generator state after each call, over ties, NaN, infinities and epsilons 0 to 1."""
+    from rl_agent.algorithms.q_learning import _one_state_propensity, _rows_propensity
+
+    rng = np.random.default_rng(seed)
+    mine, theirs = np.random.default_rng(seed + 10), np.random.default_rng(seed + 10)
+    pool = np.array([0.0, -0.0, 1.0, 0.5, np.nan, np.inf, -np.inf, 1e-300])
+    for _ in range(3000):
+        values = rng.choice(pool, size=int(rng.integers(1, 6)))
+        epsilon = float(rng.choice([0.0, 1.0, rng.random()]))
+        got = _one_state_propensity(values.tolist(), epsilon, mine)
+        expected = _rows_propensity(values[:, None].copy(), epsilon, theirs)
+        assert got[0].tolist() == expected[0].tolist() and got[0].dtype == expected[0].dtype
+        assert got[1].tobytes() == expected[1].tobytes()
+        assert mine.bit_generator.state == theirs.bit_generator.state

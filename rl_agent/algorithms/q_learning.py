@@ -96,6 +96,31 @@ def by_action_propensity(by_action: np.ndarray, epsilon: float, rng: np.random.G
                          ) -> tuple[np.ndarray, np.ndarray]:
     """``epsilon_greedy_propensity`` of (A, N) contiguous values (a table's rows gathered as
     ``table.T.take(states, axis=1)``, no transposed copy)."""
+    if by_action.shape[1] == 1:
+        return _one_state_propensity(by_action[:, 0].tolist(), epsilon, rng)
+    return _rows_propensity(by_action, epsilon, rng)
+
+
+def _one_state_propensity(values: list[float], epsilon: float, rng: np.random.Generator
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """``_rows_propensity`` of one state (one env), in Python floats: the same draws in the same order and the
+    same IEEE arithmetic, without eighteen numpy calls on arrays of one column (13 -> 5 us)."""
+    num_actions = len(values)
+    if any(value != value for value in values):  # a NaN: no maximum, so action 0 alone is best
+        best = [action == 0 for action in range(num_actions)]
+    else:
+        highest = max(values)
+        best = [value == highest for value in values]
+    keys = rng.random((1, num_actions))[0].tolist()
+    chosen = max(range(num_actions), key=lambda action: keys[action] if best[action] else -1.0)  # the first
+    if rng.random(1)[0] < epsilon:
+        chosen = int(rng.integers(num_actions, size=1)[0])  # (size 0 draws nothing: no call when not exploring)
+    share = (1.0 - epsilon) / max(sum(best), 1) if best[chosen] else 0.0
+    return np.array([chosen], dtype=np.int64), np.array([epsilon / num_actions + share])
+
+
+def _rows_propensity(by_action: np.ndarray, epsilon: float, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray]:
     actions, best = _epsilon_greedy(by_action, epsilon, rng)
     num_actions, count = by_action.shape
     chosen_best = best[actions, np.arange(count)]
