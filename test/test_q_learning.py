@@ -162,3 +162,23 @@ def test_one_states_epsilon_greedy_is_the_rows_one_draw_for_draw(seed):
         assert got[0].tolist() == expected[0].tolist() and got[0].dtype == expected[0].dtype
         assert got[1].tobytes() == expected[1].tobytes()
         assert mine.bit_generator.state == theirs.bit_generator.state
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_one_moves_update_is_the_batched_one_bit_for_bit(seed):
+    """The one-env update (Python floats) against the batched numpy one, the ground truth: the same table bytes
+    and loss after each of 2,000 moves, terminal or not, over a table with ties, zeros of both signs and NaN."""
+    rng = np.random.default_rng(seed)
+    mine, theirs = (QLearning(6, 3, QLearningConfig(alpha=0.3, gamma=0.9)) for _ in range(2))
+    start = rng.choice([0.0, -0.0, 0.5, 1.0, -2.0], size=(6, 3))
+    start[5, 1] = np.nan  # a NaN next state: its max is NaN, numpy's and the one-move path's alike
+    mine.q_values, theirs.q_values = start.copy(), start.copy()
+    for _ in range(2000):
+        state, following = float(rng.integers(5)), float(rng.integers(6))
+        move = Transitions(np.array([[state]]), np.array([[float(rng.integers(3))]]),
+                           np.array([rng.choice([0.0, 1.0, -0.5])]), np.array([[following]]),
+                           np.array([rng.random() < 0.2]), np.array([False]), np.array([0]), np.array([0]))
+        loss = mine._one_move(move)
+        expected = theirs._rows_update(move)
+        assert np.float64(loss).tobytes() == np.float64(expected).tobytes()
+        assert mine.q_values.tobytes() == theirs.q_values.tobytes()

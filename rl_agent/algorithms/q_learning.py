@@ -11,6 +11,7 @@ is one step of size alpha towards their mean target, not N compounded steps.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,6 +186,11 @@ class QLearning(TabularExplorer):
         """One batched TD update, counting no env step: how replayed mini-batches are learned."""
         if not len(batch):
             return {}
+        loss = self._one_move(batch) if len(batch) == 1 else self._rows_update(batch)
+        return {'losses/td_loss': loss, 'charts/epsilon': self.epsilon}
+
+    def _rows_update(self, batch: Transitions) -> float:
+        """The batched update; returns the mean squared TD error."""
         states = self.states(batch.observation)
         actions = batch.action[:, 0].astype(np.int64)
         # gathered by action, (A, N): the max over the actions runs along rows (``_epsilon_greedy`` says why)
@@ -192,16 +198,24 @@ class QLearning(TabularExplorer):
         target = batch.reward + self.config.gamma * np.where(batch.terminated, 0.0, next_values)
         cell, shape = states * self.q_values.shape[1] + actions, self.q_values.shape
         td_error = target - self.q_values.reshape(-1).take(cell)
-        loss = {'losses/td_loss': float((td_error**2).sum() / len(td_error)), 'charts/epsilon': self.epsilon}
-        if len(cell) == 1 and self.q_values.flags.c_contiguous:  # one env's move: its cell, as below, in 3 calls
-            self.q_values.reshape(-1)[cell] += self.config.alpha * (0.0 + td_error)  # 0.0 + : bincount's sum's -0.0
-            return loss
         # the TD errors summed per (state, action) in row order, as np.add.at sums them, with their counts
         total = np.bincount(cell, weights=td_error, minlength=self.q_values.size).reshape(shape)
         count = np.bincount(cell, minlength=self.q_values.size).reshape(shape)
         visited = count > 0
         self.q_values[visited] += self.config.alpha * total[visited] / count[visited]
-        return loss
+        return float((td_error**2).sum() / len(td_error))
+
+    def _one_move(self, batch: Transitions) -> float:
+        """``_rows_update`` of one move (one env), in Python floats: the same IEEE arithmetic (a cell's sum of
+        one TD error is 0.0 + it, its count 1), 9 -> 4 us."""
+        q_values = self.q_values
+        state, action = int(batch.observation[0, 0]), int(batch.action[0, 0])
+        following = q_values[int(batch.next_observation[0, 0])].tolist()
+        next_value = math.nan if any(value != value for value in following) else max(following)  # numpy's max
+        target = float(batch.reward[0]) + self.config.gamma * (0.0 if batch.terminated[0] else next_value)
+        td_error = target - float(q_values[state, action])
+        q_values[state, action] += self.config.alpha * (0.0 + td_error)
+        return td_error * td_error
 
     def state(self) -> dict[str, np.ndarray]:
         return {'q_values': self.q_values}
