@@ -56,7 +56,7 @@ class StepGaps:
         self.slots = EnvSlots()
         self.last = np.zeros((0, 4), dtype=np.int64)  # episode, step, ended, message of each env's newest row
         self.seen = np.zeros(0, dtype=bool)
-        self.next = np.zeros((0, 2))  # the (episode, step) of each env's next row when none is lost
+        self.next = np.zeros((0, 2))  # the (episode, step) of each env's next row when none is lost; NaN: none seen
         self.in_order = False
         """whether every row of the last message was the next step of its env (as ``next`` says): nothing lost,
         repeated or gone back"""
@@ -85,8 +85,8 @@ class StepGaps:
         slot, rank, place = self.slots.placed(rows[:, ENV_INDEX])
         self.last = grow_rows(self.last, len(self.slots))
         self.seen = grow_rows(self.seen, len(self.slots), False)
-        self.next = grow_rows(self.next, len(self.slots))
-        if rank is None and self.seen[slot].all() and (rows[:, EPISODE:STEP + 1] == self.next.take(slot, 0)).all():
+        self.next = grow_rows(self.next, len(self.slots), np.nan)  # an env never seen matches no row
+        if rank is None and (rows[:, EPISODE:STEP + 1] == self.next.take(slot, 0)).all():
             self.in_order = tracked  # the usual message: every row its env's next step, nothing to count
             self.messages += 1
             self._keep(rows, place)  # a slice for one node's envs: written at a copy's cost

@@ -212,13 +212,17 @@ class TransitionBuilder:
                   ) -> tuple[Transitions, np.ndarray]:
         """Rows of distinct envs, each its env's next step after a row seen: ``_add_once`` less what cannot be.
 
-        Rows are read by ``take`` and ``compress`` and written through ``place`` (``EnvSlots.placed``): numpy's
-        indexing of 2-D arrays by an index array or a mask costs 3 to 6 times these at 1,024 envs.
+        The next step of an env is step + 1 of its episode, or step 0 of the next episode after an end, so a
+        row links to its env's newest exactly when it is not a step 0. Rows are read by ``take`` and
+        ``compress`` and written through ``place`` (``EnvSlots.placed``): numpy's indexing of 2-D arrays by
+        an index array or a mask costs 3 to 6 times these at 1,024 envs.
         """
-        previous = self.last.take(slot, axis=0)
-        linked = (rows[:, EPISODE] == previous[:, EPISODE]) & (rows[:, STEP] == previous[:, STEP] + 1)
+        linked = rows[:, STEP] != 0.0
+        moved = slot.compress(linked)
+        transitions = _linked(self.last.take(moved, axis=0), rows.compress(linked, axis=0), self.action_size)
         self.last[place] = rows
-        return self._distinct(previous, rows, slot, linked), np.ones(len(rows), dtype=bool)
+        self._moved = (transitions, moved)
+        return transitions, np.ones(len(rows), dtype=bool)
 
     def _add_once(self, rows: np.ndarray, slot: np.ndarray) -> tuple[Transitions, np.ndarray]:
         """Rows of distinct envs: link each to its env's newest row."""
@@ -232,11 +236,7 @@ class TransitionBuilder:
         new = ~repeat
         self.last[slot[new]] = rows[new]
         self.seen[slot] = True
-        return self._distinct(previous, rows, slot, linked), new
-
-    def _distinct(self, previous: np.ndarray, rows: np.ndarray, slot: np.ndarray, linked: np.ndarray) -> Transitions:
-        """The transitions of the ``linked`` rows of distinct envs, kept with their slots for ``slots_of``."""
         transitions = _linked(previous.compress(linked, axis=0), rows.compress(linked, axis=0), self.action_size)
-        self._moved = (transitions, slot.compress(linked))
-        return transitions
+        self._moved = (transitions, slot.compress(linked))  # distinct envs: their slots, for slots_of
+        return transitions, new
 
