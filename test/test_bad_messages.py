@@ -11,6 +11,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
 from msg_bridge.codec import ActionBatch, StepBatch, encode_action, encode_step
 from msg_bridge.topics import latched_qos, stream_qos
+from rl_agent.processes import wait_until
 
 REPEATS = 3
 
@@ -135,12 +136,22 @@ def dropped(log: str) -> set[str]:
 
 def test_a_second_learner_answering_the_same_steps_is_warned_once_and_ignored(launch, tmp_path):
     env = launch('env_sim', {'env': 'hallway', 'num_envs': 4})
-    first = launch('learner', {'policy_path': str(tmp_path / 'first'), 'max_steps': 20_000})
-    second = launch('learner', {'policy_path': str(tmp_path / 'second'), 'max_steps': 20_000, 'seed': 9})
-    first.wait_for(r'training done after \d+ steps', timeout=60)
+    first = launch('learner', {'policy_path': str(tmp_path / 'first'), 'log_every': 10})
+    second = launch('learner', {'policy_path': str(tmp_path / 'second'), 'seed': 9, 'log_every': 10})
+    # Counted from when both answer (the second may start after the first has made thousands of steps).
+    for node in (first, second):
+        node.wait_for(r'train: q_learning on hallway', timeout=60)
+    heard = progress_steps(second)
+    wait_until(lambda: progress_steps(second) >= heard + 4000, 120, '4,000 steps answered by both learners')
     for node in (first, second, env):
         node.interrupt()
     log = env.output()
     assert log.count('a second answer to the same step (a repeat, or a second learner)') == 1
     duplicates = int(re.search(r'(\d+) duplicate on /rl/action', log).group(1))
     assert duplicates > 1000  # every step answered twice: one answer applied, the other counted
+
+
+def progress_steps(learner) -> int:
+    """The env steps of the learner's newest progress line (0 before the first)."""
+    found = re.findall(r' steps=(\d+) ', learner.output())
+    return int(found[-1]) if found else 0

@@ -332,8 +332,12 @@ def test_replay_persist_on_a_full_disk_is_one_error_keeps_the_old_file_and_servi
     served = []
     client = ReplayClient(probe.node, served.append, batch_size=16, info=info)
     probe.spin_until(lambda: client.connected, 10, 'the replay node')
-    client.request(3)
-    probe.spin_until(lambda: len(served) == 3, 10, 'answers from a node whose disk is full')
+
+    def three_came() -> bool:  # asked again as the learner does: the first answers may precede the match
+        client.request(3 - len(served) - len(client.pending))
+        return len(served) >= 3
+
+    probe.spin_until(three_came, 20, 'answers from a node whose disk is full')
     (small_disk / 'filler').unlink()
     replay.wait_for(r'persisted again after (\d+) failed writes', timeout=30)
     replay.interrupt(timeout=5.0)

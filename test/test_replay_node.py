@@ -164,10 +164,14 @@ def test_replay_node_serves_stored_transitions_to_the_client_that_asked(launch, 
         clients = (ReplayClient(node, big.append, batch_size=64, info=NUMBERED),
                    ReplayClient(node, small.append, batch_size=8, info=NUMBERED))
         spin_until(executor, lambda: all(client.connected for client in clients), 20, 'the replay node')
-        clients[0].request(3)
-        clients[1].request(1)
-        spin_until(executor, lambda: len(big) == 3 and len(small) == 1, 10, 'four replies')
-        assert [len(batch) for batch in big] == [64, 64, 64] and len(small[0]) == 8
+
+        def four_came() -> bool:  # asked again as the learner does: the first answers may precede the match
+            clients[0].request(3 - len(big) - len(clients[0].pending))
+            clients[1].request(1 - len(small) - len(clients[1].pending))
+            return len(big) >= 3 and len(small) >= 1
+
+        spin_until(executor, four_came, 20, 'four replies')
+        assert [len(batch) for batch in big[:3]] == [64, 64, 64] and len(small[0]) == 8
         for batch in big + small:  # every row is one stored transition, whole
             serial = batch.reward
             assert ((serial >= 0) & (serial < 50) & (serial == np.floor(serial))).all()

@@ -78,18 +78,22 @@ def test_replay_wait_a_replay_node_that_stops_answering_slows_the_learner_never_
 
 
 def resends_while_held(launch) -> tuple[str, str]:
-    """The learner's and env_sim's logs of a run in which every answer is held (replay_wait 0.5 s: the
+    """The learner's and env_sim's logs of a run in which every answer is held (replay_wait 0.3 s: the
     replay node is stopped, alive on the graph, answering nothing) while env_sim sends its step again every
-    0.1 s (its watch period), for 8 step messages."""
+    0.1 s (its watch period), for at least 8 step messages."""
     env = launch('env_sim', {'env': 'FrozenLake-v1', 'num_envs': 1, 'resend_period': 0.01})
     replay = launch('replay_buffer', {'capacity': 1000})
     replay.wait_for('storing transitions', timeout=30)
-    learner = launch('learner', {'replay': True, 'replay_updates': 1, 'replay_wait': 0.5, 'log_every': 1})
+    learner = launch('learner', {'replay': True, 'replay_updates': 1, 'replay_wait': 0.3, 'log_every': 1})
     learner.wait_for(r'episodes=\d+ steps=\d+', timeout=60)
     replay.process.send_signal(signal.SIGSTOP)
     try:
-        stopped_at = learner_steps(learner)
-        wait_until(lambda: learner_steps(learner) >= stopped_at + 8, 60, '8 steps with the replay node stopped')
+        # A progress line closes an episode, whose steps may be from before the stop: the steps after the
+        # first line printed since are all the stopped node's.
+        before = learner_steps(learner)
+        wait_until(lambda: learner_steps(learner) > before, 60, 'a progress line after the stop')
+        after = learner_steps(learner)
+        wait_until(lambda: learner_steps(learner) >= after + 8, 60, '8 steps with the replay node stopped')
     finally:
         replay.process.send_signal(signal.SIGCONT)
     learner.interrupt(timeout=10)
@@ -108,7 +112,7 @@ def test_replay_wait_a_step_sent_again_asks_for_no_mini_batch_and_its_held_answe
     second_answers = sum(int(count) for count in re.findall(r'(\d+) (?:stale|duplicate)', ignored))
     late = int(re.search(r'(\d+) actions sent after waiting', learner).group(1))
     print(f'{late} actions sent late, {second_answers} answers env_sim ignored (stale or duplicate)')
-    # Each step with the node stopped was held its 0.5 s. Before, none was (0 late): each repeat asked for
+    # Each step with the node stopped was held its 0.3 s. Before, none was (0 late): each repeat asked for
     # one more mini-batch and held one more copy of the answer, until max_pending (4) was reached and the
     # next repeat sent the answer at once, so the env moved on before its mini-batches were learned.
     assert late >= 8, learner[-2000:]
