@@ -57,7 +57,6 @@ class Worker:
         command = [sys.executable, '-c', f'from {__name__} import _serve; _serve()']
         self.process = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                         env={**os.environ, 'PYTHONPATH': path, **ONE_THREAD})
-
         self.started = False
 
     def ready(self) -> bool:
