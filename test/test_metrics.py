@@ -69,7 +69,9 @@ def record_training(launch, tmp_path):
     env_sim = launch('env_sim', {'env': 'hallway', 'num_envs': 4, 'seed': 3})
     env_sim.wait_for('serving', timeout=30)
     recorder = launch('recorder', {'output': str(path), 'discovery_period': 0.1})
-    recorder.wait_for('subscribed to /rl/step', timeout=30)
+    # env_sim sends its current step again to a reader it matched: heard, env_sim's writer knows the recorder
+    # (its reader existing is not enough: a step sent before the writer matched it was lost to it under load)
+    recorder.wait_for('first message on /rl/step', timeout=30)
     # env_sim held until the recorder hears the learner's metrics topic: unheld, the 2,000 steps were
     # over and the learner gone before a loaded recorder had discovered it (seen once in 14 min of suite)
     env_sim.process.send_signal(signal.SIGSTOP)

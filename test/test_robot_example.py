@@ -88,7 +88,8 @@ def test_robot_example_fitted_policy_beats_behaviour(launch, tmp_path, capsys):
     recorder = launch('recorder', {'output': str(bag), 'regex': '^/(odom|goal|robot/status|cmd_vel)$',
                                    'compression': 'none'})
     behaviour = _drive(launch, {'seed': 1, 'sim': {'seed': 1}}, 40,
-                       [(recorder, r'subscribed to /cmd_vel'), (recorder, r'subscribed to /odom')])
+                       [(recorder, rf'subscribed to /{topic} ') for topic in ('cmd_vel', 'goal', 'robot/status')]
+                       + [(recorder, r'first message on /odom')])  # heard: the robot's writers know the recorder
     recorder.interrupt(timeout=10)
     data = transitions(load_spec(SPEC), bag)
     assert len(data) > 500 and data.terminated.any()

@@ -61,6 +61,8 @@ def _loop(launch, spec: Path, seed: int, learner: dict, recorder=None, robot: di
     sim = launch('robot_sim', {**ROBOT, 'seed': seed, **(robot or {})})
     for topic in ('odom', 'goal') if recorder else ():
         recorder.wait_for(rf'subscribed to /{topic} ', timeout=30)
+    if recorder:  # the robot publishes until its first command: heard, its writers know the recorder
+        recorder.wait_for(r'first message on /odom', timeout=30)
     bridge = launch('spec_bridge', {'spec': str(spec)})
     bridge.wait_for(r'connected: a step per message of /odom, resets by /robot_sim/reset', timeout=30)
     for topic in ('cmd_vel', 'rl/step') if recorder else ():

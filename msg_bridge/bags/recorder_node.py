@@ -109,6 +109,7 @@ class RecorderNode(Node):
             raise ConfigError(f'parameter output: {error}') from None
         self.paused = config.start_paused
         self.recorded = 0
+        self.heard: set[str] = set()  # the topics a message came on: the first is logged, as "subscribed" is
         self.gaps = StepGaps()
         self.drops = DropCounter(self.get_logger().warning, self.resolve_topic_name)
         self.info: EnvInfo | None = None
@@ -192,6 +193,9 @@ class RecorderNode(Node):
             self.stop(error)
             return
         self.recorded += 1
+        if topic not in self.heard:  # "subscribed" says the reader exists; this, that a publisher reaches it
+            self.heard.add(topic)
+            self.get_logger().info(f'first message on {topic}')
 
     def count_gaps(self, data: bytes) -> None:
         """Follow the step ids of the rows the contract accepts; count the others by kind (still recorded)."""
