@@ -189,13 +189,14 @@ class ExtraTreesRegressor:
         self.seeds = [np.random.RandomState(config.seed + a).randint(MAX_INT, size=config.trees)
                       for a in range(num_actions)]
 
-    def _tree(self, action: int, seed: int, target: np.ndarray):
+    def _tree(self, seed: int, inputs: np.ndarray, target: np.ndarray):
         tree = self.tree_class(min_samples_leaf=self.config.min_samples_leaf, max_features=1.0, random_state=seed)
-        return tree.fit(*self.data.part(action, target), check_input=False)
+        return tree.fit(inputs, target, check_input=False)
 
     def fit(self, target: np.ndarray) -> ForestQ:
-        jobs = [(a, int(seed)) for a, seeds in enumerate(self.seeds) for seed in seeds]
-        trees = list((self.pool.map if self.pool else map)(lambda job: self._tree(*job, target), jobs))
+        parts = [self.data.part(a, target) for a in range(len(self.seeds))]  # cut once, not once a tree
+        jobs = [(int(seed), *parts[a]) for a, seeds in enumerate(self.seeds) for seed in seeds]
+        trees = list((self.pool.map if self.pool else map)(lambda job: self._tree(*job), jobs))
         count = self.config.trees
         forests = [trees[a * count:(a + 1) * count] for a in range(len(self.seeds))]
 
