@@ -222,11 +222,12 @@ class LearnerNode(Node):
             self.account(transitions)  # counts, checkpoint, max_steps: while the env steps on the answer
         else:
             self.account(transitions)  # first: the step that reaches max_steps asks for no mini-batch
+            answer = self.wires.answer(actions)
             if transitions is None:  # a step sent again: no new mini-batch, and a held answer still goes once
-                self.pacer.again(self.wires.answer(actions))
+                self.pacer.again(answer)
             else:
                 requests = self.replay.request(self.config.replay_updates) if session.training else []
-                self.pacer.send(self.wires.answer(actions), requests)
+                self.pacer.send(answer, requests)
         if len(session.stats.finished):  # one episode a message: a plot of data[2] shows each
             rows = self.metrics.rows(session, self.drops.total())
             publish_all(self.metrics_publisher, self.metrics_wire.encode_each(rows))
